@@ -1,0 +1,40 @@
+//! File outputs. Every output is written whole or not at all: to a temporary file in the
+//! same directory, then renamed over the destination.
+
+use crate::error::{Context, Result};
+use std::path::{Path, PathBuf};
+
+/// Temporary sibling path used while writing `path`.
+pub fn temp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = format!(".{name}.tmp{}", std::process::id());
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.join(tmp),
+        _ => PathBuf::from(tmp),
+    }
+}
+
+/// Write `bytes` to `path` atomically.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
+    atomic_write_with(path, |tmp| std::fs::write(tmp, bytes).map_err(|e| e.into()))
+}
+
+/// Let `write` produce the file at a temporary path, then rename it to `path`.
+/// On error the temporary file is removed and `path` is left untouched.
+pub fn atomic_write_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    if let Some(dir) = path.parent() {
+        if !dir.as_os_str().is_empty() && !dir.exists() {
+            std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create directory", dir.display()))?;
+        }
+    }
+    let tmp = temp_path(path);
+    let res = write(&tmp);
+    if let Err(e) = res {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e.context(path.display()));
+    }
+    std::fs::rename(&tmp, path).with_context(|| {
+        let _ = std::fs::remove_file(&tmp);
+        format!("{}: cannot move the finished file into place", path.display())
+    })
+}

@@ -1,0 +1,13 @@
+//! bicmp: Bi-CMPStereo (event-frame asymmetric stereo, CVPR 2026) on any GPU through
+//! hand-written WGSL compute shaders, with a plain CPU reference backend.
+//!
+//! Layout: `gpu` (adapter, device, shaders, pipelines), `graph` (named tensors and ops,
+//! memory plan, CPU and GPU executors), `ops` (one file per op: shape rule, CPU reference,
+//! WGSL dispatch), `model` (the network from named weights), `weights`, `events`, `io`, `eval`.
+
+pub mod error;
+pub mod io;
+pub mod tensor;
+
+pub use error::{Error, Result};
+pub use tensor::Tensor;

@@ -1,0 +1,290 @@
+//! Host-side tensors (row-major f32 with a shape) and safetensors files.
+
+use crate::error::{Context, Result};
+use crate::{bail, err};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// A dense row-major float32 tensor on the host (PyTorch shapes: NCHW, NCDHW, ...).
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+pub fn numel(shape: &[usize]) -> usize {
+    shape.iter().product()
+}
+
+/// `[1,3,80,144]`
+pub fn shape_str(shape: &[usize]) -> String {
+    let parts: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    format!("[{}]", parts.join(","))
+}
+
+impl Tensor {
+    pub fn zeros(shape: &[usize]) -> Tensor {
+        Tensor { shape: shape.to_vec(), data: vec![0.0; numel(shape)] }
+    }
+    pub fn full(shape: &[usize], v: f32) -> Tensor {
+        Tensor { shape: shape.to_vec(), data: vec![v; numel(shape)] }
+    }
+    pub fn new(shape: &[usize], data: Vec<f32>) -> Result<Tensor> {
+        if numel(shape) != data.len() {
+            bail!("tensor of shape {} needs {} values, got {}", shape_str(shape), numel(shape), data.len());
+        }
+        Ok(Tensor { shape: shape.to_vec(), data })
+    }
+    pub fn numel(&self) -> usize {
+        self.data.len()
+    }
+    pub fn reshape(mut self, shape: &[usize]) -> Result<Tensor> {
+        if numel(shape) != self.data.len() {
+            bail!("cannot reshape {} to {}", shape_str(&self.shape), shape_str(shape));
+        }
+        self.shape = shape.to_vec();
+        Ok(self)
+    }
+    pub fn max_abs(&self) -> f32 {
+        self.data.iter().fold(0.0f32, |m, v| m.max(v.abs()))
+    }
+}
+
+/// Difference statistics between a result and a reference, computed in f64.
+#[derive(Clone, Copy, Debug)]
+pub struct Diff {
+    pub max_abs: f64,
+    pub rel_l2: f64,
+    pub max_abs_ref: f64,
+    /// Count of positions where exactly one side is NaN/inf or the values differ in finiteness.
+    pub non_finite: usize,
+}
+
+impl std::fmt::Display for Diff {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "max_abs {:.3e} rel_l2 {:.3e} (max|ref| {:.3e}, non-finite {})",
+            self.max_abs, self.rel_l2, self.max_abs_ref, self.non_finite
+        )
+    }
+}
+
+pub fn diff(got: &[f32], want: &[f32]) -> Diff {
+    assert_eq!(got.len(), want.len(), "diff: length mismatch");
+    let (mut num, mut den, mut max_abs, mut max_ref, mut nf) = (0f64, 0f64, 0f64, 0f64, 0usize);
+    for (&g, &w) in got.iter().zip(want) {
+        if !g.is_finite() || !w.is_finite() {
+            if !(g.is_nan() && w.is_nan()) && g != w {
+                nf += 1;
+            }
+            continue;
+        }
+        let d = g as f64 - w as f64;
+        num += d * d;
+        den += (w as f64) * (w as f64);
+        max_abs = max_abs.max(d.abs());
+        max_ref = max_ref.max((w as f64).abs());
+    }
+    let rel_l2 = if den > 0.0 { (num / den).sqrt() } else { num.sqrt() };
+    Diff { max_abs, rel_l2, max_abs_ref: max_ref, non_finite: nf }
+}
+
+// ------------------------------------------------------------------------------------------
+// safetensors
+// ------------------------------------------------------------------------------------------
+
+/// Element types we read from safetensors files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DType {
+    F64,
+    F32,
+    F16,
+    BF16,
+    I64,
+    I32,
+    I16,
+    I8,
+    U64,
+    U32,
+    U16,
+    U8,
+    Bool,
+}
+
+impl DType {
+    pub fn size(self) -> usize {
+        match self {
+            DType::F64 | DType::I64 | DType::U64 => 8,
+            DType::F32 | DType::I32 | DType::U32 => 4,
+            DType::F16 | DType::BF16 | DType::I16 | DType::U16 => 2,
+            DType::I8 | DType::U8 | DType::Bool => 1,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::F64 => "F64",
+            DType::F32 => "F32",
+            DType::F16 => "F16",
+            DType::BF16 => "BF16",
+            DType::I64 => "I64",
+            DType::I32 => "I32",
+            DType::I16 => "I16",
+            DType::I8 => "I8",
+            DType::U64 => "U64",
+            DType::U32 => "U32",
+            DType::U16 => "U16",
+            DType::U8 => "U8",
+            DType::Bool => "BOOL",
+        }
+    }
+    fn from_st(d: safetensors::Dtype) -> Option<DType> {
+        use safetensors::Dtype as S;
+        Some(match d {
+            S::F64 => DType::F64,
+            S::F32 => DType::F32,
+            S::F16 => DType::F16,
+            S::BF16 => DType::BF16,
+            S::I64 => DType::I64,
+            S::I32 => DType::I32,
+            S::I16 => DType::I16,
+            S::I8 => DType::I8,
+            S::U64 => DType::U64,
+            S::U32 => DType::U32,
+            S::U16 => DType::U16,
+            S::U8 => DType::U8,
+            S::BOOL => DType::Bool,
+            _ => return None,
+        })
+    }
+    fn to_st(self) -> safetensors::Dtype {
+        use safetensors::Dtype as S;
+        match self {
+            DType::F64 => S::F64,
+            DType::F32 => S::F32,
+            DType::F16 => S::F16,
+            DType::BF16 => S::BF16,
+            DType::I64 => S::I64,
+            DType::I32 => S::I32,
+            DType::I16 => S::I16,
+            DType::I8 => S::I8,
+            DType::U64 => S::U64,
+            DType::U32 => S::U32,
+            DType::U16 => S::U16,
+            DType::U8 => S::U8,
+            DType::Bool => S::BOOL,
+        }
+    }
+}
+
+/// A tensor as stored in a file: dtype, shape and little-endian bytes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawTensor {
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    pub bytes: Vec<u8>,
+}
+
+impl RawTensor {
+    pub fn from_f32(t: &Tensor) -> RawTensor {
+        RawTensor { dtype: DType::F32, shape: t.shape.clone(), bytes: bytemuck::cast_slice(&t.data).to_vec() }
+    }
+    pub fn from_i64(shape: &[usize], v: &[i64]) -> RawTensor {
+        RawTensor { dtype: DType::I64, shape: shape.to_vec(), bytes: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
+    }
+    pub fn from_u8(shape: &[usize], v: &[u8]) -> RawTensor {
+        RawTensor { dtype: DType::U8, shape: shape.to_vec(), bytes: v.to_vec() }
+    }
+    pub fn numel(&self) -> usize {
+        numel(&self.shape)
+    }
+    /// Convert any numeric dtype to f32 (f16/bf16 upcast exactly; f64 and integers rounded).
+    pub fn to_f32(&self) -> Tensor {
+        let b = &self.bytes;
+        let data: Vec<f32> = match self.dtype {
+            DType::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
+            DType::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+            DType::F16 => {
+                b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+            }
+            DType::BF16 => {
+                b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
+            }
+            _ => self.to_f64().into_iter().map(|v| v as f32).collect(),
+        };
+        Tensor { shape: self.shape.clone(), data }
+    }
+    /// Convert any dtype to f64 values.
+    pub fn to_f64(&self) -> Vec<f64> {
+        let b = &self.bytes;
+        match self.dtype {
+            DType::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
+            DType::F32 | DType::F16 | DType::BF16 => self.to_f32().data.into_iter().map(|v| v as f64).collect(),
+            DType::I64 => b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+            DType::U64 => b.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+            DType::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+            DType::U32 => b.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+            DType::I16 => b.chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]]) as f64).collect(),
+            DType::U16 => b.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f64).collect(),
+            DType::I8 => b.iter().map(|&v| v as i8 as f64).collect(),
+            DType::U8 | DType::Bool => b.iter().map(|&v| v as f64).collect(),
+        }
+    }
+    /// Integer view as i64 (exact for every integer dtype).
+    pub fn to_i64(&self) -> Result<Vec<i64>> {
+        let b = &self.bytes;
+        Ok(match self.dtype {
+            DType::I64 => b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect(),
+            DType::U64 => b.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
+            DType::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
+            DType::U32 => b.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
+            DType::I16 => b.chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]]) as i64).collect(),
+            DType::U16 => b.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as i64).collect(),
+            DType::I8 => b.iter().map(|&v| v as i8 as i64).collect(),
+            DType::U8 | DType::Bool => b.iter().map(|&v| v as i64).collect(),
+            d => bail!("expected an integer tensor, found {}", d.name()),
+        })
+    }
+}
+
+/// Read every tensor of a safetensors file. Errors name the file.
+pub fn read_safetensors(path: &Path) -> Result<BTreeMap<String, RawTensor>> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+    parse_safetensors(&bytes).map_err(|e| e.context(path.display()))
+}
+
+/// Parse a safetensors buffer (validates the header, offsets and dtypes).
+pub fn parse_safetensors(bytes: &[u8]) -> Result<BTreeMap<String, RawTensor>> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| err!("not a valid safetensors file ({e})"))?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let dtype = DType::from_st(view.dtype())
+            .with_context(|| format!("tensor '{name}' has unsupported dtype {:?}", view.dtype()))?;
+        out.insert(name.clone(), RawTensor { dtype, shape: view.shape().to_vec(), bytes: view.data().to_vec() });
+    }
+    Ok(out)
+}
+
+/// Serialize tensors to safetensors bytes (names sorted, as the format requires).
+pub fn serialize_safetensors(tensors: &BTreeMap<String, RawTensor>) -> Result<Vec<u8>> {
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .map(|(k, t)| {
+            let v = safetensors::tensor::TensorView::new(t.dtype.to_st(), t.shape.clone(), &t.bytes)
+                .map_err(|e| err!("tensor '{k}': {e}"))?;
+            Ok((k.clone(), v))
+        })
+        .collect::<Result<_>>()?;
+    safetensors::tensor::serialize(views, None).map_err(|e| err!("safetensors serialization: {e}"))
+}
+
+/// Write tensors atomically (temp file + rename).
+pub fn write_safetensors(path: &Path, tensors: &BTreeMap<String, RawTensor>) -> Result<()> {
+    let bytes = serialize_safetensors(tensors)?;
+    crate::io::atomic_write(path, &bytes)
+}
+
+/// Read one f32-convertible tensor by name.
+pub fn get_f32(map: &BTreeMap<String, RawTensor>, name: &str) -> Result<Tensor> {
+    map.get(name).map(|t| t.to_f32()).with_context(|| format!("tensor '{name}' not found"))
+}
