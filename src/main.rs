@@ -1,1 +1,34 @@
-fn main() {}
+//! The `bicmp` command line. Thin: parses arguments and calls the library.
+//! Every failure prints one line `error: <message>` and exits with status 1.
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "bicmp", version, about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Placeholder until the engine lands.
+    Version,
+}
+
+fn run(cli: Cli) -> bicmp::Result<()> {
+    match cli.cmd {
+        Cmd::Version => {
+            println!("bicmp {}", env!("CARGO_PKG_VERSION"));
+            Ok(())
+        }
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}
