@@ -6,7 +6,10 @@
 //! WGSL dispatch), `model` (the network from named weights), `weights`, `events`, `io`, `eval`.
 
 pub mod error;
+pub mod gpu;
+pub mod graph;
 pub mod io;
+pub mod ops;
 pub mod tensor;
 
 pub use error::{Error, Result};

@@ -4,7 +4,11 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bicmp", version, about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU")]
+#[command(
+    name = "bicmp",
+    version,
+    about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,

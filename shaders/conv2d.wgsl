@@ -1,0 +1,134 @@
+// Conv2d as an implicit GEMM: C[co, p] = sum_k W[co, k] * X_col[k, p], with k = (ci, u, v) and
+// p = (oy, ox); the im2col column is gathered on the fly (zero padding), never materialised.
+// A workgroup computes a BM x BN tile (BM output channels x BN output pixels); each invocation
+// holds RM x RN accumulators (register blocking: what counts on lavapipe is how many
+// multiply-adds each loaded value feeds). K advances in steps of BK through workgroup memory.
+// Epilogue: + bias[co], + residual, then the activation.
+//!include common.wgsl
+
+struct Params {
+    cin: u32, h: u32, w: u32,
+    cout: u32, ho: u32, wo: u32,
+    kh: u32, kw: u32, sh: u32, sw: u32, ph: u32, pw: u32,
+    n_pix: u32, k_total: u32, tiles_n: u32, tiles: u32,
+    act: u32, alpha: f32, has_bias: u32, has_res: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> Wt: array<f32>;
+@group(0) @binding(3) var<storage, read> Bias: array<f32>;
+@group(0) @binding(4) var<storage, read> Res: array<f32>;
+@group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+
+const TM: u32 = 16u;
+const TN: u32 = 16u;
+const RM: u32 = 8u;
+const RN: u32 = 8u;
+const BK: u32 = 8u;
+const NT: u32 = TM * TN;
+const BM: u32 = TM * RM;
+const BN: u32 = TN * RN;
+
+var<workgroup> As: array<f32, BK * BM>;
+var<workgroup> Bs: array<f32, BK * BN>;
+
+@compute @workgroup_size(NT)
+fn main(@builtin(local_invocation_index) lid: u32,
+        @builtin(workgroup_id) wid: vec3<u32>,
+        @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = linear_wg(wid, nwg);
+    if (tile >= P.tiles) {
+        return;
+    }
+    let img = wid.z;
+    let m0 = (tile / P.tiles_n) * BM;
+    let p0 = (tile % P.tiles_n) * BN;
+    let tx = lid % TN;
+    let ty = lid / TN;
+    let khw = P.kh * P.kw;
+    let x_base = img * P.cin * P.h * P.w;
+
+    var acc: array<f32, RM * RN>;
+    for (var i = 0u; i < RM * RN; i++) {
+        acc[i] = 0.0;
+    }
+
+    for (var k0 = 0u; k0 < P.k_total; k0 += BK) {
+        // Weights: As[kk][mm] = W[m0 + mm, k0 + kk] (consecutive invocations read along k).
+        for (var i = lid; i < BK * BM; i += NT) {
+            let kk = i % BK;
+            let mm = i / BK;
+            let m = m0 + mm;
+            let k = k0 + kk;
+            var v = 0.0;
+            if (m < P.cout && k < P.k_total) {
+                v = Wt[m * P.k_total + k];
+            }
+            As[kk * BM + mm] = v;
+        }
+        // Input patches: Bs[kk][nn] = X_col[k0 + kk, p0 + nn] (consecutive invocations read along p).
+        for (var i = lid; i < BK * BN; i += NT) {
+            let nn = i % BN;
+            let kk = i / BN;
+            let p = p0 + nn;
+            let k = k0 + kk;
+            var v = 0.0;
+            if (p < P.n_pix && k < P.k_total) {
+                let ci = k / khw;
+                let r = k - ci * khw;
+                let u = r / P.kw;
+                let vv = r - u * P.kw;
+                let oy = p / P.wo;
+                let ox = p - oy * P.wo;
+                let iy = i32(oy * P.sh + u) - i32(P.ph);
+                let ix = i32(ox * P.sw + vv) - i32(P.pw);
+                if (iy >= 0 && iy < i32(P.h) && ix >= 0 && ix < i32(P.w)) {
+                    v = X[x_base + (ci * P.h + u32(iy)) * P.w + u32(ix)];
+                }
+            }
+            Bs[kk * BN + nn] = v;
+        }
+        workgroupBarrier();
+        for (var kk = 0u; kk < BK; kk++) {
+            var a: array<f32, RM>;
+            var b: array<f32, RN>;
+            for (var i = 0u; i < RM; i++) {
+                a[i] = As[kk * BM + ty + i * TM];
+            }
+            for (var j = 0u; j < RN; j++) {
+                b[j] = Bs[kk * BN + tx + j * TN];
+            }
+            for (var i = 0u; i < RM; i++) {
+                for (var j = 0u; j < RN; j++) {
+                    acc[i * RN + j] = fma(a[i], b[j], acc[i * RN + j]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+
+    let y_base = img * P.cout * P.n_pix;
+    for (var i = 0u; i < RM; i++) {
+        let m = m0 + ty + i * TM;
+        if (m >= P.cout) {
+            continue;
+        }
+        var bias = 0.0;
+        if (P.has_bias != 0u) {
+            bias = Bias[m];
+        }
+        for (var j = 0u; j < RN; j++) {
+            let p = p0 + tx + j * TN;
+            if (p >= P.n_pix) {
+                continue;
+            }
+            let o = y_base + m * P.n_pix + p;
+            var v = acc[i * RN + j] + bias;
+            if (P.has_res != 0u) {
+                v += Res[o];
+            }
+            Y[o] = activate(v, P.act, P.alpha);
+        }
+    }
+}

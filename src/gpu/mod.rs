@@ -1,0 +1,515 @@
+//! GPU context: adapter selection, device with the adapter's own limits, shader modules and
+//! compute pipelines cached by (shader, entry point, defines), buffers and readback.
+//!
+//! Adapter choice: `BICMP_ADAPTER=<substring>` picks an adapter by name; otherwise a real GPU is
+//! preferred (`PowerPreference::HighPerformance`, no fallback) and lavapipe (Vulkan on the CPU,
+//! the fallback adapter) is used when there is none.
+
+pub mod shaders;
+
+use crate::error::Result;
+use crate::{bail, err};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// Environment variable that selects an adapter by (case-insensitive) name substring.
+pub const ADAPTER_ENV: &str = "BICMP_ADAPTER";
+
+const NO_ADAPTER_HELP: &str = "no usable GPU adapter found (install a Vulkan driver; on Debian/Ubuntu \
+`apt-get install mesa-vulkan-drivers` gives lavapipe, a CPU Vulkan driver), or run with --backend cpu";
+
+fn backends() -> wgpu::Backends {
+    wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = backends();
+    desc.flags = wgpu::InstanceFlags::empty();
+    wgpu::Instance::new(desc)
+}
+
+/// Description of every adapter wgpu can see (for `bicmp info`).
+pub fn list_adapters() -> Vec<wgpu::AdapterInfo> {
+    let inst = instance();
+    pollster::block_on(inst.enumerate_adapters(backends()))
+        .iter()
+        .map(|a| a.get_info())
+        .collect()
+}
+
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.device_type, info.backend, info.driver, info.driver_info
+    )
+}
+
+/// A GPU device plus the caches every program shares.
+pub struct Gpu {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    /// Why this adapter was chosen (for `bicmp info`).
+    pub choice: String,
+    pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
+    errors: Arc<Mutex<Vec<String>>>,
+}
+
+#[derive(Clone, PartialEq, Eq, Hash, Debug)]
+struct PipelineKey {
+    shader: &'static str,
+    entry: &'static str,
+    defines: Vec<(&'static str, i64)>,
+}
+
+/// A kernel: shader file, entry point and compile-time defines (see `shaders.rs`).
+#[derive(Clone, Debug)]
+pub struct Kernel {
+    pub shader: &'static str,
+    pub entry: &'static str,
+    pub defines: Vec<(&'static str, i64)>,
+}
+
+impl Kernel {
+    pub fn new(shader: &'static str, entry: &'static str) -> Kernel {
+        Kernel {
+            shader,
+            entry,
+            defines: Vec::new(),
+        }
+    }
+    pub fn define(mut self, name: &'static str, v: i64) -> Kernel {
+        self.defines.push((name, v));
+        self
+    }
+}
+
+impl Gpu {
+    /// Select an adapter (see module docs) and open a device with the adapter's limits.
+    pub fn new() -> Result<Gpu> {
+        let inst = instance();
+        let filter = std::env::var(ADAPTER_ENV)
+            .ok()
+            .filter(|s| !s.trim().is_empty());
+        let (adapter, choice) = if let Some(f) = filter {
+            let all = pollster::block_on(inst.enumerate_adapters(backends()));
+            let fl = f.to_lowercase();
+            let names: Vec<String> = all.iter().map(|a| a.get_info().name).collect();
+            match all
+                .into_iter()
+                .find(|a| a.get_info().name.to_lowercase().contains(&fl))
+            {
+                Some(a) => (a, format!("{ADAPTER_ENV}={f}")),
+                None => bail!(
+                    "{ADAPTER_ENV}={f} matches no adapter (found: {})",
+                    if names.is_empty() {
+                        "none".to_string()
+                    } else {
+                        names.join(", ")
+                    }
+                ),
+            }
+        } else {
+            let hp = pollster::block_on(inst.request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::HighPerformance,
+                force_fallback_adapter: false,
+                compatible_surface: None,
+                apply_limit_buckets: false,
+            }));
+            match hp {
+                Ok(a) if a.get_info().device_type != wgpu::DeviceType::Cpu => {
+                    (a, "high-performance GPU".to_string())
+                }
+                other => {
+                    let fb =
+                        pollster::block_on(inst.request_adapter(&wgpu::RequestAdapterOptions {
+                            power_preference: wgpu::PowerPreference::HighPerformance,
+                            force_fallback_adapter: true,
+                            compatible_surface: None,
+                            apply_limit_buckets: false,
+                        }));
+                    match (fb, other) {
+                        (Ok(a), _) => (a, "fallback adapter (no real GPU found)".to_string()),
+                        (Err(_), Ok(a)) => (a, "only adapter found".to_string()),
+                        (Err(_), Err(_)) => bail!("{NO_ADAPTER_HELP}"),
+                    }
+                }
+            }
+        };
+        Self::from_adapter(adapter, choice)
+    }
+
+    fn from_adapter(adapter: wgpu::Adapter, choice: String) -> Result<Gpu> {
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let wanted =
+            wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
+        let features = adapter.features() & wanted;
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("bicmp"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| err!("cannot open GPU device {}: {e}", info.name))?;
+        let errors: Arc<Mutex<Vec<String>>> = Arc::default();
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            if let Ok(mut v) = sink.lock() {
+                v.push(e.to_string().lines().next().unwrap_or("").to_string());
+            }
+        }));
+        Ok(Gpu {
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            choice,
+            pipelines: Mutex::default(),
+            errors,
+        })
+    }
+
+    /// One device for the whole process (tests, benchmarks and the CLI share it).
+    pub fn shared() -> Result<Arc<Gpu>> {
+        static GPU: OnceLock<std::result::Result<Arc<Gpu>, String>> = OnceLock::new();
+        GPU.get_or_init(|| Gpu::new().map(Arc::new).map_err(|e| e.0))
+            .clone()
+            .map_err(crate::Error)
+    }
+
+    pub fn name(&self) -> String {
+        describe(&self.info)
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Errors wgpu reported outside an error scope since the last call.
+    pub fn take_errors(&self) -> Vec<String> {
+        self.errors
+            .lock()
+            .map(|mut v| std::mem::take(&mut *v))
+            .unwrap_or_default()
+    }
+
+    /// Fail with the first uncaptured wgpu error, if any.
+    pub fn check_errors(&self, what: &str) -> Result<()> {
+        let e = self.take_errors();
+        if let Some(first) = e.first() {
+            bail!("GPU error during {what}: {first}");
+        }
+        Ok(())
+    }
+
+    /// The compute pipeline for a kernel, compiled once and cached.
+    pub fn pipeline(&self, k: &Kernel) -> Result<wgpu::ComputePipeline> {
+        let key = PipelineKey {
+            shader: k.shader,
+            entry: k.entry,
+            defines: k.defines.clone(),
+        };
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return Ok(p.clone());
+        }
+        let (module, info, pp) = shaders::validate(k.shader, &k.defines)?;
+        shaders::check_portable(k.shader, k.entry, &module, &info)?;
+        let (inv, bytes) = shaders::entry_resources(&module, &info, k.entry)?;
+        if inv > self.limits.max_compute_invocations_per_workgroup
+            || bytes > self.limits.max_compute_workgroup_storage_size
+        {
+            bail!("shaders/{} entry {}: needs {inv} invocations and {bytes} B of workgroup memory, over this adapter's limits", k.shader, k.entry);
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let sm = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(k.shader),
+                source: wgpu::ShaderSource::Wgsl(pp.text.into()),
+            });
+        let pipe = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(k.entry),
+                layout: None,
+                module: &sm,
+                entry_point: Some(k.entry),
+                compilation_options: wgpu::PipelineCompilationOptions::default(),
+                cache: None,
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            bail!(
+                "shaders/{} entry {}: pipeline creation failed: {e}",
+                k.shader,
+                k.entry
+            );
+        }
+        self.pipelines.lock().unwrap().insert(key, pipe.clone());
+        Ok(pipe)
+    }
+
+    /// Number of distinct pipelines compiled so far.
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.lock().unwrap().len()
+    }
+
+    /// A storage buffer of `bytes` bytes (rounded up to 16). Out-of-memory is an error.
+    pub fn storage_buffer(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
+        let size = bytes.max(16).div_ceil(16) * 16;
+        if size > self.limits.max_buffer_size {
+            bail!(
+                "buffer '{label}' of {} is over this adapter's max buffer size of {}",
+                fmt_bytes(size),
+                fmt_bytes(self.limits.max_buffer_size)
+            );
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        if pollster::block_on(scope.pop()).is_some() {
+            bail!(
+                "GPU out of memory allocating '{label}' ({}): try --backend cpu or a smaller size",
+                fmt_bytes(size)
+            );
+        }
+        Ok(b)
+    }
+
+    /// Upload f32 data into a new storage buffer.
+    pub fn upload(&self, label: &str, data: &[f32]) -> Result<wgpu::Buffer> {
+        let b = self.storage_buffer(label, (data.len() * 4) as u64)?;
+        if !data.is_empty() {
+            self.queue.write_buffer(&b, 0, bytemuck::cast_slice(data));
+        }
+        Ok(b)
+    }
+
+    /// Upload raw 32-bit words into a new storage buffer.
+    pub fn upload_u32(&self, label: &str, data: &[u32]) -> Result<wgpu::Buffer> {
+        let b = self.storage_buffer(label, (data.len() * 4) as u64)?;
+        if !data.is_empty() {
+            self.queue.write_buffer(&b, 0, bytemuck::cast_slice(data));
+        }
+        Ok(b)
+    }
+
+    /// Read `len` 32-bit words starting at word `offset` of a buffer (waits for the GPU).
+    pub fn read_u32(&self, buf: &wgpu::Buffer, offset: usize, len: usize) -> Result<Vec<u32>> {
+        if len == 0 {
+            return Ok(Vec::new());
+        }
+        let bytes = (len * 4) as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.div_ceil(4) * 4,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(buf, (offset * 4) as u64, &staging, 0, bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        match rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => bail!("GPU readback failed: {e}"),
+            Err(_) => bail!("GPU readback failed: no map callback"),
+        }
+        let view = slice
+            .get_mapped_range()
+            .map_err(|e| err!("GPU readback failed: {e}"))?;
+        let out: Vec<u32> = bytemuck::cast_slice(&view[..]).to_vec();
+        drop(view);
+        staging.unmap();
+        Ok(out)
+    }
+
+    pub fn read_f32(&self, buf: &wgpu::Buffer, offset: usize, len: usize) -> Result<Vec<f32>> {
+        Ok(self
+            .read_u32(buf, offset, len)?
+            .into_iter()
+            .map(f32::from_bits)
+            .collect())
+    }
+
+    /// Block until all submitted work is done.
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| err!("GPU wait failed: {e}"))?;
+        Ok(())
+    }
+
+    /// Run one kernel now, outside any graph (used by the event representations and warp):
+    /// binding 0 is the uniform `params`, bindings 1.. are `buffers` in order.
+    pub fn run_kernel(
+        &self,
+        k: &Kernel,
+        params: &[u32],
+        buffers: &[&wgpu::Buffer],
+        workgroups: [u32; 3],
+    ) -> Result<()> {
+        let pipe = self.pipeline(k)?;
+        let ubuf = self.uniform_buffer(params)?;
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: ubuf.as_entire_binding(),
+        }];
+        for (i, b) in buffers.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(k.entry),
+            layout: &pipe.get_bind_group_layout(0),
+            entries: &entries,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&pipe);
+            pass.set_bind_group(0, &bg, &[]);
+            pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        }
+        self.queue.submit([enc.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            bail!("kernel {}::{} failed: {e}", k.shader, k.entry);
+        }
+        Ok(())
+    }
+
+    /// A uniform buffer holding `params` (padded to 16 bytes).
+    pub fn uniform_buffer(&self, params: &[u32]) -> Result<wgpu::Buffer> {
+        let mut words = params.to_vec();
+        while words.len() % 4 != 0 || words.is_empty() {
+            words.push(0);
+        }
+        let b = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("params"),
+            size: (words.len() * 4) as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.queue.write_buffer(&b, 0, bytemuck::cast_slice(&words));
+        Ok(b)
+    }
+
+    /// Text for `bicmp info`: the chosen adapter, its limits and features.
+    pub fn report(&self) -> String {
+        let l = &self.limits;
+        let mut s = String::new();
+        s.push_str(&format!(
+            "chosen adapter: {} [{}]\n",
+            self.name(),
+            self.choice
+        ));
+        s.push_str(&format!(
+            "  max storage buffer binding: {}\n",
+            fmt_bytes(l.max_storage_buffer_binding_size)
+        ));
+        s.push_str(&format!(
+            "  max buffer size:            {}\n",
+            fmt_bytes(l.max_buffer_size)
+        ));
+        s.push_str(&format!(
+            "  max storage buffers/stage:  {}\n",
+            l.max_storage_buffers_per_shader_stage
+        ));
+        s.push_str(&format!(
+            "  max workgroup memory:       {}\n",
+            fmt_bytes(l.max_compute_workgroup_storage_size as u64)
+        ));
+        s.push_str(&format!(
+            "  max invocations/workgroup:  {}\n",
+            l.max_compute_invocations_per_workgroup
+        ));
+        s.push_str(&format!(
+            "  max workgroups/dimension:   {}\n",
+            l.max_compute_workgroups_per_dimension
+        ));
+        s.push_str(&format!(
+            "  min storage offset align:   {}\n",
+            l.min_storage_buffer_offset_alignment
+        ));
+        s.push_str(&format!(
+            "  features requested:         {:?}\n",
+            self.features
+        ));
+        s
+    }
+}
+
+pub fn fmt_bytes(b: u64) -> String {
+    if b >= 1 << 30 {
+        format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
+    } else if b >= 1 << 20 {
+        format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64)
+    } else if b >= 1 << 10 {
+        format!("{:.1} KiB", b as f64 / 1024.0)
+    } else {
+        format!("{b} B")
+    }
+}
+
+/// Split a number of workgroups over x and y so that neither exceeds 65,535.
+/// Shaders recover the linear index with `linear_wg(wid, nwg)` from common.wgsl.
+pub fn grid(n: u64) -> Result<[u32; 3]> {
+    const MAXD: u64 = 65_535;
+    if n == 0 {
+        return Ok([0, 1, 1]);
+    }
+    if n <= MAXD {
+        return Ok([n as u32, 1, 1]);
+    }
+    let y = n.div_ceil(MAXD);
+    if y > MAXD {
+        bail!("dispatch of {n} workgroups is too large");
+    }
+    let x = n.div_ceil(y);
+    Ok([x as u32, y as u32, 1])
+}
+
+/// Builder for the uniform words of a dispatch (u32, i32 and f32 bit patterns).
+#[derive(Default, Clone, Debug)]
+pub struct Params(pub Vec<u32>);
+
+impl Params {
+    pub fn new() -> Params {
+        Params(Vec::new())
+    }
+    pub fn u(mut self, v: usize) -> Params {
+        self.0.push(v as u32);
+        self
+    }
+    pub fn i(mut self, v: i64) -> Params {
+        self.0.push(v as i32 as u32);
+        self
+    }
+    pub fn f(mut self, v: f32) -> Params {
+        self.0.push(v.to_bits());
+        self
+    }
+    pub fn words(&self) -> &[u32] {
+        &self.0
+    }
+}

@@ -1,0 +1,260 @@
+//! The WGSL sources, embedded at compile time, and a tiny preprocessor:
+//! - `//!include name.wgsl` on its own line inserts another shader file (once per file);
+//! - a *define* `(NAME, value)` replaces the line `const NAME: T = ...;` with the given value,
+//!   so one source gives several tile configurations (workgroup arrays need `const` sizes).
+//! Errors (naga parse/validation) are mapped back to `shaders/<file>:<line>:<col>`.
+
+use crate::bail;
+use crate::error::Result;
+
+macro_rules! shader_table {
+    ($($name:literal),* $(,)?) => {
+        /// Every shader file in `shaders/` (a test checks that the directory and this table agree).
+        pub const SHADERS: &[(&str, &str)] = &[
+            $(($name, include_str!(concat!("../../shaders/", $name)))),*
+        ];
+    };
+}
+
+shader_table!("common.wgsl", "conv2d.wgsl", "elementwise.wgsl",);
+
+pub fn source(name: &str) -> Option<&'static str> {
+    SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+}
+
+/// A preprocessed shader and a map from its lines back to (file, line).
+pub struct Preprocessed {
+    pub text: String,
+    lines: Vec<(&'static str, usize)>,
+}
+
+impl Preprocessed {
+    /// `file:line` of a 1-based line of the preprocessed text.
+    pub fn origin(&self, line: usize) -> (&'static str, usize) {
+        self.lines
+            .get(line.saturating_sub(1))
+            .copied()
+            .unwrap_or(("?", line))
+    }
+}
+
+pub fn preprocess(name: &str, defines: &[(&str, i64)]) -> Result<Preprocessed> {
+    let mut out = Preprocessed {
+        text: String::new(),
+        lines: Vec::new(),
+    };
+    let mut included: Vec<&'static str> = Vec::new();
+    let mut used = vec![false; defines.len()];
+    expand(name, defines, &mut used, &mut included, &mut out, 0)?;
+    for (i, u) in used.iter().enumerate() {
+        if !u {
+            bail!(
+                "shader {name}: define {} matches no `const {}` line",
+                defines[i].0,
+                defines[i].0
+            );
+        }
+    }
+    Ok(out)
+}
+
+fn expand(
+    name: &str,
+    defines: &[(&str, i64)],
+    used: &mut [bool],
+    included: &mut Vec<&'static str>,
+    out: &mut Preprocessed,
+    depth: usize,
+) -> Result<()> {
+    if depth > 8 {
+        bail!("shader {name}: include nesting too deep");
+    }
+    let Some(&(fname, src)) = SHADERS.iter().find(|(n, _)| *n == name) else {
+        bail!("unknown shader '{name}' (not in src/gpu/shaders.rs)");
+    };
+    if included.contains(&fname) {
+        return Ok(());
+    }
+    included.push(fname);
+    for (i, line) in src.lines().enumerate() {
+        let t = line.trim_start();
+        if let Some(inc) = t.strip_prefix("//!include ") {
+            expand(inc.trim(), defines, used, included, out, depth + 1)?;
+            continue;
+        }
+        let mut emitted = false;
+        if let Some(rest) = t.strip_prefix("const ") {
+            if let Some((lhs, _)) = rest.split_once('=') {
+                if let Some((cname, ty)) = lhs.split_once(':') {
+                    let (cname, ty) = (cname.trim(), ty.trim());
+                    if let Some(k) = defines.iter().position(|(d, _)| *d == cname) {
+                        let v = defines[k].1;
+                        let lit = match ty {
+                            "u32" => format!("{v}u"),
+                            "i32" => format!("{v}i"),
+                            "f32" => format!("{v}.0"),
+                            "bool" => (if v != 0 { "true" } else { "false" }).to_string(),
+                            _ => bail!(
+                                "shaders/{fname}:{}: define {cname} has unsupported type {ty}",
+                                i + 1
+                            ),
+                        };
+                        out.text
+                            .push_str(&format!("const {cname}: {ty} = {lit};\n"));
+                        used[k] = true;
+                        emitted = true;
+                    }
+                }
+            }
+        }
+        if !emitted {
+            out.text.push_str(line);
+            out.text.push('\n');
+        }
+        out.lines.push((fname, i + 1));
+    }
+    Ok(())
+}
+
+/// Parse and validate with naga; returns the module and its validation info.
+/// Errors read `shaders/<file>:<line>:<col>: <message>`.
+pub fn validate(
+    name: &str,
+    defines: &[(&str, i64)],
+) -> Result<(naga::Module, naga::valid::ModuleInfo, Preprocessed)> {
+    let pp = preprocess(name, defines)?;
+    let module = match naga::front::wgsl::parse_str(&pp.text) {
+        Ok(m) => m,
+        Err(e) => {
+            let loc = e.location(&pp.text);
+            let (f, l, c) = match loc {
+                Some(l) => {
+                    let (f, line) = pp.origin(l.line_number as usize);
+                    (f, line, l.line_position)
+                }
+                None => (name, 0, 0),
+            };
+            bail!("shaders/{f}:{l}:{c}: {}", e.message());
+        }
+    };
+    let mut v = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::all(),
+    );
+    let info = match v.validate(&module) {
+        Ok(i) => i,
+        Err(e) => {
+            let loc = e.location(&pp.text);
+            let (f, l, c) = match loc {
+                Some(l) => {
+                    let (f, line) = pp.origin(l.line_number as usize);
+                    (f, line, l.line_position)
+                }
+                None => (name, 0, 0),
+            };
+            bail!("shaders/{f}:{l}:{c}: {}", e.as_inner());
+        }
+    };
+    Ok((module, info, pp))
+}
+
+/// Portable limits we hold every kernel to (wgpu does not check workgroup memory itself).
+pub const MAX_INVOCATIONS: u32 = 256;
+pub const MAX_WORKGROUP_BYTES: u32 = 16 * 1024;
+
+/// Workgroup size and workgroup-memory bytes of an entry point.
+pub fn entry_resources(
+    module: &naga::Module,
+    info: &naga::valid::ModuleInfo,
+    entry: &str,
+) -> Result<(u32, u32)> {
+    let Some(idx) = module.entry_points.iter().position(|e| e.name == entry) else {
+        bail!("shader has no entry point '{entry}'");
+    };
+    let ep = &module.entry_points[idx];
+    let fi = info.get_entry_point(idx);
+    let inv = ep.workgroup_size.iter().product::<u32>();
+    let mut bytes = 0u32;
+    for (h, g) in module.global_variables.iter() {
+        if g.space == naga::AddressSpace::WorkGroup && !fi[h].is_empty() {
+            bytes += module.types[g.ty].inner.size(module.to_ctx());
+        }
+    }
+    Ok((inv, bytes))
+}
+
+/// Check an entry point against the portable limits.
+pub fn check_portable(
+    name: &str,
+    entry: &str,
+    module: &naga::Module,
+    info: &naga::valid::ModuleInfo,
+) -> Result<()> {
+    let (inv, bytes) = entry_resources(module, info, entry)?;
+    if inv > MAX_INVOCATIONS {
+        bail!("shaders/{name} entry {entry}: {inv} invocations per workgroup, over the portable {MAX_INVOCATIONS}");
+    }
+    if bytes > MAX_WORKGROUP_BYTES {
+        bail!("shaders/{name} entry {entry}: {bytes} bytes of workgroup memory, over the portable {MAX_WORKGROUP_BYTES}");
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_shader_file_is_registered() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
+        let mut on_disk: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".wgsl"))
+            .collect();
+        on_disk.sort();
+        let mut table: Vec<String> = SHADERS.iter().map(|(n, _)| n.to_string()).collect();
+        table.sort();
+        assert_eq!(
+            on_disk, table,
+            "shaders/ and the table in src/gpu/shaders.rs disagree"
+        );
+    }
+
+    /// Every shader parses and validates with naga, and every entry point stays within the
+    /// portable limits (<= 256 invocations, <= 16 KiB workgroup memory) with its default
+    /// defines. Ops that pick other tile defines are checked again when their pipeline is built.
+    #[test]
+    fn every_shader_validates_within_portable_limits() {
+        for (name, _) in SHADERS {
+            let (module, info, _) = validate(name, &[]).unwrap_or_else(|e| panic!("{e}"));
+            for ep in &module.entry_points {
+                check_portable(name, &ep.name, &module, &info).unwrap_or_else(|e| panic!("{e}"));
+            }
+        }
+    }
+
+    #[test]
+    fn errors_point_at_file_line_and_column() {
+        let e = preprocess("conv2d.wgsl", &[("NOPE", 1)]).err().unwrap().0;
+        assert!(e.contains("NOPE"), "{e}");
+        let pp = preprocess("conv2d.wgsl", &[]).unwrap();
+        // Lines of the included common.wgsl map back to it, the others to conv2d.wgsl.
+        let line = pp
+            .text
+            .lines()
+            .position(|l| l.starts_with("fn linear_wg"))
+            .unwrap()
+            + 1;
+        assert_eq!(pp.origin(line).0, "common.wgsl");
+        let line = pp
+            .text
+            .lines()
+            .position(|l| l.starts_with("struct Params"))
+            .unwrap()
+            + 1;
+        assert_eq!(pp.origin(line).0, "conv2d.wgsl");
+        let ok = preprocess("conv2d.wgsl", &[("TM", 8)]).unwrap();
+        assert!(ok.text.contains("const TM: u32 = 8u;"));
+    }
+}

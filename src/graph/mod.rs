@@ -1,0 +1,297 @@
+//! The graph: named tensors with static shapes and the ops between them.
+//!
+//! Model code builds a [`Graph`] once per input size; it is then compiled for a backend
+//! ([`Program`]): the CPU executor runs each op's plain reference implementation, the GPU
+//! executor turns the nodes into a flat list of dispatches with buffers from a lifetime-based
+//! memory plan ([`plan`]), pipelines cached by kernel (not by shape) and parameters in a uniform
+//! buffer. A forward pass does no CPU readback.
+
+pub mod cpu;
+pub mod gpu;
+pub mod plan;
+mod program;
+
+pub use program::{Backend, CompileOptions, Program, ProgramStats};
+
+use crate::bail;
+use crate::error::Result;
+use crate::tensor::{shape_str, Tensor};
+use std::sync::Arc;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct TensorId(pub u32);
+
+impl TensorId {
+    pub fn idx(self) -> usize {
+        self.0 as usize
+    }
+}
+
+#[derive(Clone, Debug)]
+pub enum TensorKind {
+    /// Set before every run.
+    Input,
+    /// A constant (weights), uploaded once per program.
+    Constant(Arc<Tensor>),
+    /// Produced by a node.
+    Value,
+}
+
+#[derive(Clone, Debug)]
+pub struct TensorInfo {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub kind: TensorKind,
+    /// Index of the producing node for values.
+    pub producer: Option<usize>,
+}
+
+impl TensorInfo {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    pub fn bytes(&self) -> u64 {
+        self.numel() as u64 * 4
+    }
+}
+
+/// Buffer handle inside a compiled GPU program (tensor, constant, scratch or dummy).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BufRef(pub(crate) usize);
+
+/// A tensor as a GPU op sees it: its buffer and shape. The buffer may be larger than the
+/// tensor (memory-plan slots are shared): kernels must take sizes from their parameters,
+/// never from `arrayLength`.
+#[derive(Clone, Debug)]
+pub struct GpuTensor {
+    pub buf: BufRef,
+    pub shape: Vec<usize>,
+}
+
+impl GpuTensor {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// What an op's GPU encoder gets: its inputs, outputs and scratch buffers.
+pub struct GpuIo {
+    pub inputs: Vec<GpuTensor>,
+    pub outputs: Vec<GpuTensor>,
+    pub scratch: Vec<BufRef>,
+}
+
+/// One operation kind. Implementations live in `src/ops/`, one file each, holding the shape
+/// rule, the CPU reference and the GPU dispatch.
+pub trait Op: Send + Sync + std::fmt::Debug {
+    /// Short kind name used in messages and benchmarks, e.g. "conv2d".
+    fn kind(&self) -> &'static str;
+    /// Output shapes from input shapes, or a message saying what does not fit.
+    fn infer(&self, inputs: &[&[usize]]) -> std::result::Result<Vec<Vec<usize>>, String>;
+    /// CPU reference. `outputs` are allocated with the inferred shapes and zero-filled.
+    fn cpu(&self, inputs: &[&Tensor], outputs: &mut [Tensor]);
+    /// Record the GPU dispatches of this op.
+    fn gpu(&self, enc: &mut gpu::Encoder<'_>, io: &GpuIo) -> Result<()>;
+    /// Scratch buffers (in f32 elements) the GPU path needs while this node runs.
+    fn scratch(&self, _inputs: &[&[usize]]) -> Vec<usize> {
+        Vec::new()
+    }
+    /// Multiply-accumulate count (for benchmarks and the cost report).
+    fn macs(&self, _inputs: &[&[usize]], _outputs: &[&[usize]]) -> u64 {
+        0
+    }
+}
+
+#[derive(Debug)]
+pub struct Node {
+    pub name: String,
+    pub op: Box<dyn Op>,
+    pub inputs: Vec<TensorId>,
+    pub outputs: Vec<TensorId>,
+}
+
+#[derive(Debug, Default)]
+pub struct Graph {
+    pub tensors: Vec<TensorInfo>,
+    pub nodes: Vec<Node>,
+    /// Tensors the caller reads after a run; they are never reused by the memory plan.
+    pub outputs: Vec<TensorId>,
+}
+
+impl Graph {
+    pub fn new() -> Graph {
+        Graph::default()
+    }
+
+    fn push(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        kind: TensorKind,
+        producer: Option<usize>,
+    ) -> TensorId {
+        let id = TensorId(self.tensors.len() as u32);
+        self.tensors.push(TensorInfo {
+            name: name.to_string(),
+            shape: shape.to_vec(),
+            kind,
+            producer,
+        });
+        id
+    }
+
+    /// A tensor set before each run.
+    pub fn input(&mut self, name: &str, shape: &[usize]) -> TensorId {
+        self.push(name, shape, TensorKind::Input, None)
+    }
+
+    /// A constant (weights).
+    pub fn constant(&mut self, name: &str, t: Tensor) -> TensorId {
+        let shape = t.shape.clone();
+        self.push(name, &shape, TensorKind::Constant(Arc::new(t)), None)
+    }
+
+    /// Add a node; its outputs are named `name` (one output) or `name.i`.
+    /// Shape mismatches give an error naming the node, the op, its inputs and their shapes.
+    pub fn op(
+        &mut self,
+        name: &str,
+        op: impl Op + 'static,
+        inputs: &[TensorId],
+    ) -> Result<Vec<TensorId>> {
+        self.op_boxed(name, Box::new(op), inputs)
+    }
+
+    pub fn op_boxed(
+        &mut self,
+        name: &str,
+        op: Box<dyn Op>,
+        inputs: &[TensorId],
+    ) -> Result<Vec<TensorId>> {
+        for &i in inputs {
+            if i.idx() >= self.tensors.len() {
+                bail!(
+                    "node '{name}' ({}): input id {} does not exist",
+                    op.kind(),
+                    i.0
+                );
+            }
+        }
+        let shapes: Vec<&[usize]> = inputs
+            .iter()
+            .map(|&i| self.tensors[i.idx()].shape.as_slice())
+            .collect();
+        let outs = match op.infer(&shapes) {
+            Ok(o) => o,
+            Err(msg) => {
+                let desc: Vec<String> = inputs
+                    .iter()
+                    .map(|&i| {
+                        format!(
+                            "'{}' {}",
+                            self.tensors[i.idx()].name,
+                            shape_str(&self.tensors[i.idx()].shape)
+                        )
+                    })
+                    .collect();
+                bail!(
+                    "node '{name}' ({}): {msg} (inputs: {})",
+                    op.kind(),
+                    desc.join(", ")
+                );
+            }
+        };
+        let node_idx = self.nodes.len();
+        let n = outs.len();
+        let ids: Vec<TensorId> = outs
+            .iter()
+            .enumerate()
+            .map(|(k, s)| {
+                let tname = if n == 1 {
+                    name.to_string()
+                } else {
+                    format!("{name}.{k}")
+                };
+                self.push(&tname, s, TensorKind::Value, Some(node_idx))
+            })
+            .collect();
+        self.nodes.push(Node {
+            name: name.to_string(),
+            op,
+            inputs: inputs.to_vec(),
+            outputs: ids.clone(),
+        });
+        Ok(ids)
+    }
+
+    /// Add a node with exactly one output.
+    pub fn op1(
+        &mut self,
+        name: &str,
+        op: impl Op + 'static,
+        inputs: &[TensorId],
+    ) -> Result<TensorId> {
+        let kind = op.kind();
+        let v = self.op(name, op, inputs)?;
+        if v.len() != 1 {
+            bail!(
+                "node '{name}' ({kind}): expected one output, got {}",
+                v.len()
+            );
+        }
+        Ok(v[0])
+    }
+
+    /// Give a tensor a (reference) name, e.g. `stage.img_branch.recon`.
+    pub fn set_name(&mut self, id: TensorId, name: &str) {
+        self.tensors[id.idx()].name = name.to_string();
+    }
+
+    pub fn mark_output(&mut self, id: TensorId) {
+        if !self.outputs.contains(&id) {
+            self.outputs.push(id);
+        }
+    }
+
+    pub fn shape(&self, id: TensorId) -> &[usize] {
+        &self.tensors[id.idx()].shape
+    }
+
+    pub fn name(&self, id: TensorId) -> &str {
+        &self.tensors[id.idx()].name
+    }
+
+    pub fn find(&self, name: &str) -> Option<TensorId> {
+        self.tensors
+            .iter()
+            .position(|t| t.name == name)
+            .map(|i| TensorId(i as u32))
+    }
+
+    pub fn input_ids(&self) -> Vec<TensorId> {
+        (0..self.tensors.len())
+            .filter(|&i| matches!(self.tensors[i].kind, TensorKind::Input))
+            .map(|i| TensorId(i as u32))
+            .collect()
+    }
+
+    /// Total multiply-accumulates of all nodes.
+    pub fn macs(&self) -> u64 {
+        self.nodes.iter().map(|n| self.node_macs(n)).sum()
+    }
+
+    pub fn node_macs(&self, n: &Node) -> u64 {
+        let ins: Vec<&[usize]> = n.inputs.iter().map(|&i| self.shape(i)).collect();
+        let outs: Vec<&[usize]> = n.outputs.iter().map(|&i| self.shape(i)).collect();
+        n.op.macs(&ins, &outs)
+    }
+
+    /// Bytes of all constants.
+    pub fn constant_bytes(&self) -> u64 {
+        self.tensors
+            .iter()
+            .filter(|t| matches!(t.kind, TensorKind::Constant(_)))
+            .map(|t| t.bytes())
+            .sum()
+    }
+}

@@ -1,0 +1,252 @@
+//! A compiled graph for one backend, with one interface for both.
+
+use super::gpu::GpuProgram;
+use super::{Graph, TensorId, TensorKind};
+use crate::bail;
+use crate::error::Result;
+use crate::gpu::Gpu;
+use crate::tensor::{shape_str, Tensor};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// Where a graph runs.
+#[derive(Clone)]
+pub enum Backend {
+    /// The plain CPU reference implementations (also the test oracle).
+    Cpu,
+    /// WGSL kernels on a wgpu device.
+    Gpu(Arc<Gpu>),
+}
+
+impl Backend {
+    /// `gpu` (the shared device: a real GPU, else lavapipe) or `cpu`.
+    pub fn from_name(name: &str) -> Result<Backend> {
+        match name {
+            "cpu" => Ok(Backend::Cpu),
+            "gpu" => Ok(Backend::Gpu(Gpu::shared()?)),
+            other => bail!("unknown backend '{other}' (use gpu or cpu)"),
+        }
+    }
+    pub fn describe(&self) -> String {
+        match self {
+            Backend::Cpu => format!("cpu ({} threads)", rayon::current_num_threads()),
+            Backend::Gpu(g) => format!("gpu: {}", g.name()),
+        }
+    }
+    pub fn is_gpu(&self) -> bool {
+        matches!(self, Backend::Gpu(_))
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct CompileOptions {
+    /// Share buffers between values with disjoint lifetimes (the memory plan).
+    pub reuse: bool,
+    /// GPU only: guard words after every buffer, sentinel fill before runs (op tests).
+    pub guard: bool,
+    /// Tensors to keep readable after a run, besides the graph outputs.
+    pub keep: Vec<TensorId>,
+}
+
+impl Default for CompileOptions {
+    fn default() -> Self {
+        CompileOptions {
+            reuse: true,
+            guard: false,
+            keep: Vec::new(),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct ProgramStats {
+    /// Bytes of activation buffers (GPU: the memory plan's total; CPU: peak live bytes of the
+    /// last run).
+    pub activation_bytes: u64,
+    /// Lower bound: largest sum of simultaneously live values.
+    pub live_peak_bytes: u64,
+    pub constant_bytes: u64,
+    pub dispatches: usize,
+    pub pipelines: usize,
+}
+
+enum Inner {
+    Cpu {
+        inputs: HashMap<TensorId, Tensor>,
+        values: HashMap<TensorId, Tensor>,
+        peak: u64,
+    },
+    Gpu(GpuProgram),
+}
+
+pub struct Program {
+    graph: Arc<Graph>,
+    keep: Vec<TensorId>,
+    inner: Inner,
+}
+
+impl Program {
+    pub fn compile(backend: &Backend, graph: Arc<Graph>, opts: CompileOptions) -> Result<Program> {
+        let inner = match backend {
+            Backend::Cpu => Inner::Cpu {
+                inputs: HashMap::new(),
+                values: HashMap::new(),
+                peak: 0,
+            },
+            Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(
+                gpu.clone(),
+                &graph,
+                opts.reuse,
+                opts.guard,
+                &opts.keep,
+            )?),
+        };
+        Ok(Program {
+            graph,
+            keep: opts.keep,
+            inner,
+        })
+    }
+
+    pub fn graph(&self) -> &Graph {
+        &self.graph
+    }
+
+    pub fn gpu_program(&self) -> Option<&GpuProgram> {
+        match &self.inner {
+            Inner::Gpu(p) => Some(p),
+            Inner::Cpu { .. } => None,
+        }
+    }
+
+    pub fn set_input(&mut self, id: TensorId, t: &Tensor) -> Result<()> {
+        let info = &self.graph.tensors[id.idx()];
+        if !matches!(info.kind, TensorKind::Input) {
+            bail!("'{}' is not an input of the graph", info.name);
+        }
+        if t.shape != info.shape {
+            bail!(
+                "input '{}' has shape {}, the graph expects {}",
+                info.name,
+                shape_str(&t.shape),
+                shape_str(&info.shape)
+            );
+        }
+        match &mut self.inner {
+            Inner::Cpu { inputs, .. } => {
+                inputs.insert(id, t.clone());
+            }
+            Inner::Gpu(p) => p.set_input(id, &t.data)?,
+        }
+        Ok(())
+    }
+
+    /// Run the forward pass.
+    pub fn run(&mut self) -> Result<()> {
+        match &mut self.inner {
+            Inner::Cpu {
+                inputs,
+                values,
+                peak,
+            } => {
+                let r = super::cpu::run(&self.graph, inputs, &self.keep, None)?;
+                *values = r.values;
+                *peak = r.peak_bytes;
+                Ok(())
+            }
+            Inner::Gpu(p) => p.run(),
+        }
+    }
+
+    /// Debug mode: run step by step and hand every tensor in `want` to `sink` as soon as it
+    /// has been produced (so the memory plan is unchanged).
+    pub fn run_observed(
+        &mut self,
+        want: &[TensorId],
+        sink: &mut dyn FnMut(TensorId, Tensor),
+    ) -> Result<()> {
+        let graph = self.graph.clone();
+        match &mut self.inner {
+            Inner::Cpu {
+                inputs,
+                values,
+                peak,
+            } => {
+                let mut obs = |_: usize, outs: &[(TensorId, &Tensor)]| {
+                    for (id, t) in outs {
+                        if want.contains(id) {
+                            sink(*id, (*t).clone());
+                        }
+                    }
+                };
+                let r = super::cpu::run(&graph, inputs, &self.keep, Some(&mut obs))?;
+                *values = r.values;
+                *peak = r.peak_bytes;
+                Ok(())
+            }
+            Inner::Gpu(p) => p.run_nodes(|ni| {
+                for &o in &graph.nodes[ni].outputs {
+                    if want.contains(&o) {
+                        let data = p.read(o)?;
+                        sink(
+                            o,
+                            Tensor {
+                                shape: graph.shape(o).to_vec(),
+                                data,
+                            },
+                        );
+                    }
+                }
+                Ok(())
+            }),
+        }
+    }
+
+    /// Read an output (or kept) tensor after a run.
+    pub fn read(&self, id: TensorId) -> Result<Tensor> {
+        let shape = self.graph.shape(id).to_vec();
+        if !self.graph.outputs.contains(&id)
+            && !self.keep.contains(&id)
+            && !matches!(self.graph.tensors[id.idx()].kind, TensorKind::Input)
+        {
+            bail!(
+                "tensor '{}' is not an output of the program (mark it or keep it)",
+                self.graph.name(id)
+            );
+        }
+        match &self.inner {
+            Inner::Cpu { values, inputs, .. } => {
+                match values.get(&id).or_else(|| inputs.get(&id)) {
+                    Some(t) => Ok(t.clone()),
+                    None => bail!(
+                        "tensor '{}' has not been computed (run first)",
+                        self.graph.name(id)
+                    ),
+                }
+            }
+            Inner::Gpu(p) => Ok(Tensor {
+                shape,
+                data: p.read(id)?,
+            }),
+        }
+    }
+
+    pub fn stats(&self) -> ProgramStats {
+        match &self.inner {
+            Inner::Cpu { peak, .. } => ProgramStats {
+                activation_bytes: *peak,
+                live_peak_bytes: *peak,
+                constant_bytes: self.graph.constant_bytes(),
+                dispatches: self.graph.nodes.len(),
+                pipelines: 0,
+            },
+            Inner::Gpu(p) => ProgramStats {
+                activation_bytes: p.stats.activation_bytes,
+                live_peak_bytes: p.stats.live_peak_bytes,
+                constant_bytes: p.stats.constant_bytes,
+                dispatches: p.stats.dispatches,
+                pipelines: p.stats.pipelines,
+            },
+        }
+    }
+}

@@ -1,0 +1,110 @@
+//! Operations. One file per op (family): parameters, shape rule, CPU reference, GPU dispatch
+//! and tests against the CPU reference through the shared [`harness`].
+
+pub mod conv2d;
+pub mod elementwise;
+pub mod harness;
+
+pub use conv2d::Conv2d;
+pub use elementwise::Unary;
+
+/// Activations used by the network (applied in conv epilogues and as standalone ops).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    /// LeakyReLU with the given negative slope (0.1 in the adapters / concentration net).
+    LeakyRelu(f32),
+    /// `x * tanh(softplus(x))`, PyTorch softplus with threshold 20.
+    Mish,
+    Tanh,
+    Sigmoid,
+}
+
+impl Act {
+    /// Code understood by `activate()` in shaders/common.wgsl.
+    pub fn code(self) -> u32 {
+        match self {
+            Act::None => 0,
+            Act::Relu => 1,
+            Act::LeakyRelu(_) => 2,
+            Act::Mish => 3,
+            Act::Tanh => 4,
+            Act::Sigmoid => 5,
+        }
+    }
+    pub fn alpha(self) -> f32 {
+        match self {
+            Act::LeakyRelu(a) => a,
+            _ => 0.0,
+        }
+    }
+    /// The CPU reference (float32 results; transcendental functions evaluated in f64).
+    #[inline]
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Act::None => x,
+            Act::Relu => x.max(0.0),
+            Act::LeakyRelu(a) => {
+                if x >= 0.0 {
+                    x
+                } else {
+                    x * a
+                }
+            }
+            Act::Mish => {
+                let xd = x as f64;
+                let sp = if x > 20.0 { xd } else { xd.exp().ln_1p() };
+                (xd * sp.tanh()) as f32
+            }
+            Act::Tanh => (x as f64).tanh() as f32,
+            Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
+        }
+    }
+}
+
+/// Small deterministic generator (splitmix64) for test inputs and benchmarks.
+#[derive(Clone, Debug)]
+pub struct Rng(pub u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    /// Uniform in [-a, a).
+    pub fn sym(&mut self, a: f32) -> f32 {
+        (2.0 * self.uniform() - 1.0) * a
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n.max(1) as u64) as usize
+    }
+    pub fn tensor(&mut self, shape: &[usize], a: f32) -> crate::Tensor {
+        let n: usize = shape.iter().product();
+        crate::Tensor {
+            shape: shape.to_vec(),
+            data: (0..n).map(|_| self.sym(a)).collect(),
+        }
+    }
+}
+
+/// Check helper for `Op::infer`: `shape` must have `rank` dimensions.
+pub fn want_rank(what: &str, shape: &[usize], rank: usize) -> Result<(), String> {
+    if shape.len() != rank {
+        return Err(format!(
+            "{what} must have {rank} dimensions, got {}",
+            crate::tensor::shape_str(shape)
+        ));
+    }
+    Ok(())
+}
