@@ -2,11 +2,19 @@
 //! and tests against the CPU reference through the shared [`harness`].
 
 pub mod conv2d;
+pub mod convex;
 pub mod elementwise;
+pub mod gru;
+pub mod gwc;
 pub mod harness;
+pub mod lookup;
 
 pub use conv2d::Conv2d;
+pub use convex::ConvexUp;
 pub use elementwise::Unary;
+pub use gru::{GruRh, GruUpdate};
+pub use gwc::Gwc;
+pub use lookup::{DispPyramid, Lookup};
 
 /// Activations used by the network (applied in conv epilogues and as standalone ops).
 #[derive(Clone, Copy, Debug, PartialEq)]

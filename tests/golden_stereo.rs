@@ -1,0 +1,146 @@
+//! Golden checks of the stereo-matching ops (gwc volumes, disparity pyramid, lookups, convex
+//! upsampling) against the official reference tensors of case 2 (80x144), on the CPU reference
+//! and on the GPU. Tolerances from reference/README.md (intermediates): relative L2 <= 2e-5
+//! and max abs <= 5e-5 * max(1, max|ref|).
+//!
+//! Reads /work/shared/reference/case2_small.safetensors (or $BICMP_REFERENCE_DIR); skips with a
+//! message when it is absent.
+
+use bicmp::graph::{Backend, CompileOptions, Graph, Program, TensorId};
+use bicmp::ops::{ConvexUp, DispPyramid, Gwc, Lookup};
+use bicmp::tensor::{diff, get_f32, read_safetensors, RawTensor};
+use bicmp::Tensor;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+fn reference() -> Option<BTreeMap<String, RawTensor>> {
+    let dir = std::env::var("BICMP_REFERENCE_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| PathBuf::from("/work/shared/reference"));
+    let path = dir.join("case2_small.safetensors");
+    if !path.exists() {
+        eprintln!(
+            "SKIP golden stereo test: {} is absent (set BICMP_REFERENCE_DIR)",
+            path.display()
+        );
+        return None;
+    }
+    Some(read_safetensors(&path).unwrap_or_else(|e| panic!("{e}")))
+}
+
+fn check(what: &str, got: &Tensor, want: &Tensor) {
+    assert_eq!(got.shape, want.shape, "{what}: shape");
+    let d = diff(&got.data, &want.data);
+    let bound = 5e-5 * d.max_abs_ref.max(1.0);
+    eprintln!("{what}: {d}");
+    assert!(
+        d.non_finite == 0 && d.rel_l2 <= 2e-5 && d.max_abs <= bound,
+        "{what}: {d} (bounds rel_l2 2e-5, max_abs {bound:.2e})"
+    );
+}
+
+struct Golden {
+    graph: Arc<Graph>,
+    inputs: Vec<(TensorId, Tensor)>,
+    /// (output, reference name, reference tensor)
+    checks: Vec<(TensorId, String, Tensor)>,
+}
+
+fn build(r: &BTreeMap<String, RawTensor>) -> Golden {
+    let t = |name: &str| get_f32(r, name).unwrap_or_else(|e| panic!("{e}"));
+    let mut g = Graph::new();
+    let mut inputs = Vec::new();
+    let mut checks = Vec::new();
+    let mut input = |g: &mut Graph, name: &str| {
+        let v = t(name);
+        let id = g.input(name, &v.shape);
+        inputs.push((id, v));
+        id
+    };
+    // Volumes: 0 = image branch, 1 = event branch; reference = image features.
+    for (k, br) in ["img_branch", "ev_branch"].iter().enumerate() {
+        let im8 = input(&mut g, &format!("stage.{br}.image8"));
+        let ev8 = input(&mut g, &format!("stage.{br}.event8"));
+        let v = g
+            .op1(&format!("vol8.gwc.{k}"), Gwc::new(8, 16), &[im8, ev8])
+            .unwrap();
+        checks.push((v, format!("vol8.gwc.{k}"), t(&format!("vol8.gwc.{k}"))));
+        let im4 = input(&mut g, &format!("stage.{br}.image4"));
+        let ev4 = input(&mut g, &format!("stage.{br}.event4"));
+        let v = g
+            .op1(&format!("vol4.gwc.{k}"), Gwc::new(8, 32), &[im4, ev4])
+            .unwrap();
+        checks.push((v, format!("vol4.gwc.{k}"), t(&format!("vol4.gwc.{k}"))));
+    }
+    // Stage-1 pyramid and lookup at disp = 0 (iteration 0), from the reference volumes (each
+    // op is checked on reference inputs, so differences don't compound).
+    let vol8 = [input(&mut g, "vol8.gwc.0"), input(&mut g, "vol8.gwc.1")];
+    let p0 = g.op("geo8.pyr0", DispPyramid::new(2), &[vol8[0]]).unwrap();
+    let p1 = g.op("geo8.pyr1", DispPyramid::new(2), &[vol8[1]]).unwrap();
+    checks.push((p0[1], "geo8.pyr0.l1".into(), t("geo8.pyr0.l1")));
+    let d8 = input(&mut g, "iter.s8.0.disp_in");
+    let geo8 = g
+        .op1(
+            "geo8.iter0",
+            Lookup::new(4, &[1.0, 1.0, 0.5, 0.5]),
+            &[d8, p0[0], p1[0], p0[1], p1[1]],
+        )
+        .unwrap();
+    checks.push((geo8, "geo8.iter0".into(), t("geo8.iter0")));
+    // Stage-2 pyramid of the classif output and lookup at the stage's initial disparity.
+    let att = input(&mut g, "vol4.att_weights");
+    let p4 = g.op("geo4.pyr", DispPyramid::new(3), &[att]).unwrap();
+    let d4 = input(&mut g, "iter.s4.0.disp_in");
+    let geo4 = g
+        .op1(
+            "geo4.iter0",
+            Lookup::new(4, &[1.0, 0.5, 0.25]),
+            &[d4, p4[0], p4[1], p4[2]],
+        )
+        .unwrap();
+    checks.push((geo4, "geo4.iter0".into(), t("geo4.iter0")));
+    // Convex upsampling of the first stage-1 update.
+    let disp = input(&mut g, "iter.s8.0.disp_out");
+    let mask = input(&mut g, "iter.s8.0.mask");
+    let up = g
+        .op1("iter.s8.0.up4", ConvexUp::new(4), &[disp, mask])
+        .unwrap();
+    checks.push((up, "iter.s8.0.up4".into(), t("iter.s8.0.up4")));
+    for (id, _, _) in &checks {
+        g.mark_output(*id);
+    }
+    Golden {
+        graph: Arc::new(g),
+        inputs,
+        checks,
+    }
+}
+
+fn run(backend: &Backend, gold: &Golden) {
+    let mut p = Program::compile(backend, gold.graph.clone(), CompileOptions::default())
+        .unwrap_or_else(|e| panic!("{e}"));
+    for (id, v) in &gold.inputs {
+        p.set_input(*id, v).unwrap();
+    }
+    p.run().unwrap_or_else(|e| panic!("{e}"));
+    for (id, name, want) in &gold.checks {
+        let got = p.read(*id).unwrap();
+        check(&format!("{} {name}", backend.describe()), &got, want);
+    }
+}
+
+#[test]
+fn stereo_ops_match_reference_cpu() {
+    let Some(r) = reference() else { return };
+    run(&Backend::Cpu, &build(&r));
+}
+
+#[test]
+fn stereo_ops_match_reference_gpu() {
+    let Some(r) = reference() else { return };
+    let Some(gpu) = bicmp::ops::harness::test_gpu() else {
+        return;
+    };
+    run(&gpu, &build(&r));
+}
