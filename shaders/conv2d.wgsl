@@ -9,7 +9,7 @@
 struct Params {
     cin: u32, h: u32, w: u32,
     cout: u32, ho: u32, wo: u32,
-    kh: u32, kw: u32, sh: u32, sw: u32, ph: u32, pw: u32,
+    ph: u32, pw: u32,
     n_pix: u32, k_total: u32, tiles_n: u32, tiles: u32,
     act: u32, alpha: f32, has_bias: u32, has_res: u32,
 }
@@ -21,6 +21,15 @@ struct Params {
 @group(0) @binding(4) var<storage, read> Res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
+// Kernel geometry is compile-time (one pipeline per kernel shape, not per tensor shape), so
+// the im2col index arithmetic divides by constants.
+const KH: u32 = 3u;
+const KW: u32 = 3u;
+const SH: u32 = 1u;
+const SW: u32 = 1u;
+const KHW: u32 = KH * KW;
+// Tile: TM x TN invocations, each RM x RN outputs; NT must be a multiple of BN so that each
+// invocation always gathers the same output pixel (its coordinates are computed once).
 const TM: u32 = 16u;
 const TN: u32 = 16u;
 const RM: u32 = 8u;
@@ -29,6 +38,7 @@ const BK: u32 = 8u;
 const NT: u32 = TM * TN;
 const BM: u32 = TM * RM;
 const BN: u32 = TN * RN;
+const KSTEP: u32 = NT / BN;
 
 var<workgroup> As: array<f32, BK * BM>;
 var<workgroup> Bs: array<f32, BK * BN>;
@@ -46,8 +56,14 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let p0 = (tile % P.tiles_n) * BN;
     let tx = lid % TN;
     let ty = lid / TN;
-    let khw = P.kh * P.kw;
     let x_base = img * P.cin * P.h * P.w;
+    let nn = lid % BN;
+    let kk0 = lid / BN;
+    let p_own = p0 + nn;
+    let p_ok = p_own < P.n_pix;
+    let oy = p_own / P.wo;
+    let iy0 = i32(oy * SH) - i32(P.ph);
+    let ix0 = i32((p_own - oy * P.wo) * SW) - i32(P.pw);
 
     var acc: array<f32, RM * RN>;
     for (var i = 0u; i < RM * RN; i++) {
@@ -67,22 +83,18 @@ fn main(@builtin(local_invocation_index) lid: u32,
             }
             As[kk * BM + mm] = v;
         }
-        // Input patches: Bs[kk][nn] = X_col[k0 + kk, p0 + nn] (consecutive invocations read along p).
-        for (var i = lid; i < BK * BN; i += NT) {
-            let nn = i % BN;
-            let kk = i / BN;
-            let p = p0 + nn;
+        // Input patches: Bs[kk][nn] = X_col[k0 + kk, p0 + nn]; this invocation's column nn is
+        // fixed, so consecutive invocations read consecutive pixels.
+        for (var r = 0u; r < BK / KSTEP; r++) {
+            let kk = kk0 + r * KSTEP;
             let k = k0 + kk;
             var v = 0.0;
-            if (p < P.n_pix && k < P.k_total) {
-                let ci = k / khw;
-                let r = k - ci * khw;
-                let u = r / P.kw;
-                let vv = r - u * P.kw;
-                let oy = p / P.wo;
-                let ox = p - oy * P.wo;
-                let iy = i32(oy * P.sh + u) - i32(P.ph);
-                let ix = i32(ox * P.sw + vv) - i32(P.pw);
+            if (p_ok && k < P.k_total) {
+                let ci = k / KHW;
+                let rr = k - ci * KHW;
+                let u = rr / KW;
+                let iy = iy0 + i32(u);
+                let ix = ix0 + i32(rr - u * KW);
                 if (iy >= 0 && iy < i32(P.h) && ix >= 0 && ix < i32(P.w)) {
                     v = X[x_base + (ci * P.h + u32(iy)) * P.w + u32(ix)];
                 }

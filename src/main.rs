@@ -1,31 +1,99 @@
 //! The `bicmp` command line. Thin: parses arguments and calls the library.
 //! Every failure prints one line `error: <message>` and exits with status 1.
 
-use clap::{Parser, Subcommand};
+use bicmp::graph::Backend;
+use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(
-    name = "bicmp",
-    version,
-    about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU"
-)]
+#[command(name = "bicmp", version, about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU")]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
 }
 
+/// `--backend gpu|cpu`, shared by every command that computes.
+#[derive(Args, Clone)]
+struct BackendArg {
+    /// gpu: a real GPU if present, else lavapipe (BICMP_ADAPTER=<name> picks an adapter);
+    /// cpu: the plain reference implementation.
+    #[arg(long, default_value = "gpu", value_parser = ["gpu", "cpu"])]
+    backend: String,
+}
+
+impl BackendArg {
+    fn get(&self) -> bicmp::Result<Backend> {
+        Backend::from_name(&self.backend)
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
-    /// Placeholder until the engine lands.
-    Version,
+    /// List the GPU adapters, the one bicmp would use, and its limits and features.
+    Info,
+    /// Benchmarks (GFLOP/s, GB/s) with the device named.
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// What to benchmark: `ops` (the dominant convolutions).
+    #[arg(default_value = "ops")]
+    what: String,
+    /// gpu, cpu or both.
+    #[arg(long, default_value = "both", value_parser = ["gpu", "cpu", "both"])]
+    backend: String,
+    /// Only cases whose name contains this.
+    #[arg(long)]
+    filter: Option<String>,
+    /// Timed repetitions per case (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+}
+
+fn info() -> bicmp::Result<()> {
+    let all = bicmp::gpu::list_adapters();
+    println!("adapters found: {}", all.len());
+    for a in &all {
+        println!("  - {}", bicmp::gpu::describe(a));
+    }
+    match bicmp::gpu::Gpu::new() {
+        Ok(g) => print!("{}", g.report()),
+        Err(e) => println!("no GPU backend: {e}"),
+    }
+    println!("cpu backend: {} threads", rayon::current_num_threads());
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> bicmp::Result<()> {
+    let cases = match a.what.as_str() {
+        "ops" => bicmp::bench::op_cases(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use ops)"),
+    };
+    let mut backends = Vec::new();
+    if a.backend == "gpu" || a.backend == "both" {
+        backends.push(Backend::from_name("gpu")?);
+    }
+    if a.backend == "cpu" || a.backend == "both" {
+        backends.push(Backend::Cpu);
+    }
+    for b in &backends {
+        println!("backend: {}", b.describe());
+        bicmp::bench::print_header();
+        for c in &cases {
+            if a.filter.as_ref().is_some_and(|f| !c.name.contains(f.as_str())) {
+                continue;
+            }
+            let r = bicmp::bench::run_case(b, c, 1, a.reps.max(1))?;
+            bicmp::bench::print_row(&r);
+        }
+    }
+    Ok(())
 }
 
 fn run(cli: Cli) -> bicmp::Result<()> {
     match cli.cmd {
-        Cmd::Version => {
-            println!("bicmp {}", env!("CARGO_PKG_VERSION"));
-            Ok(())
-        }
+        Cmd::Info => info(),
+        Cmd::Bench(a) => bench(a),
     }
 }
 

@@ -190,6 +190,10 @@ impl Op for Conv2d {
         let tiles_n = n_pix.div_ceil(bn);
         let tiles = g.cout.div_ceil(bm) * tiles_n;
         let k = Kernel::new("conv2d.wgsl", "main")
+            .define("KH", g.kh as i64)
+            .define("KW", g.kw as i64)
+            .define("SH", self.stride.0 as i64)
+            .define("SW", self.stride.1 as i64)
             .define("TM", tm as i64)
             .define("TN", tn as i64)
             .define("RM", rm as i64)
@@ -201,10 +205,6 @@ impl Op for Conv2d {
             .u(g.cout)
             .u(g.ho)
             .u(g.wo)
-            .u(g.kh)
-            .u(g.kw)
-            .u(self.stride.0)
-            .u(self.stride.1)
             .u(self.pad.0)
             .u(self.pad.1)
             .u(n_pix)
