@@ -1,6 +1,8 @@
 //! File outputs. Every output is written whole or not at all: to a temporary file in the
 //! same directory, then renamed over the destination.
 
+pub mod export;
+
 use crate::error::{Context, Result};
 use std::path::{Path, PathBuf};
 
