@@ -6,6 +6,7 @@
 //! WGSL dispatch), `model` (the network from named weights), `weights`, `events`, `io`, `eval`.
 
 pub mod error;
+pub mod eval;
 pub mod io;
 pub mod tensor;
 

@@ -14,6 +14,8 @@ struct Cli {
 enum Cmd {
     /// Placeholder until the engine lands.
     Version,
+    /// Metrics of predicted disparity PNGs against DSEC ground truth.
+    Eval(bicmp::eval::cli::EvalArgs),
 }
 
 fn run(cli: Cli) -> bicmp::Result<()> {
@@ -22,6 +24,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
             println!("bicmp {}", env!("CARGO_PKG_VERSION"));
             Ok(())
         }
+        Cmd::Eval(args) => bicmp::eval::cli::run(&args),
     }
 }
 
