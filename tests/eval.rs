@@ -368,6 +368,37 @@ fn bad_input_names_the_file() {
         &["zurich_city_99_z", "no ground-truth sequence"],
     );
 
+    // predictions for a sequence whose ground truth is absent (DSEC test GT is not public)
+    let gt_root = tmp.path().join("gt_root/test");
+    let seq = gt_root.join("synth_00_a");
+    std::fs::create_dir_all(seq.join("disparity/event")).unwrap();
+    std::fs::copy(seq_dir().join("synth_00_a.csv"), seq.join("synth_00_a.csv")).unwrap();
+    for idx in [2, 4] {
+        let name = format!("disparity/event/{idx:06}.png");
+        std::fs::copy(seq_dir().join(&name), seq.join(&name)).unwrap();
+    }
+    let hidden = gt_root.join("thun_01_a");
+    std::fs::create_dir_all(&hidden).unwrap();
+    std::fs::write(
+        hidden.join("thun_01_a.csv"),
+        "# timestamp_us, file_index\n5, 0\n",
+    )
+    .unwrap();
+    let both = tmp.path().join("both");
+    make_predictions(&both.join("synth_00_a"));
+    make_predictions(&both.join("thun_01_a"));
+    expect_error(
+        &both,
+        gt_root.parent().unwrap(),
+        &[
+            "sequence thun_01_a has predictions but no ground truth",
+            "disparity/event",
+        ],
+    );
+    std::fs::remove_dir_all(both.join("thun_01_a")).unwrap();
+    let report = bicmp::eval::evaluate_dirs(&both, gt_root.parent().unwrap()).unwrap();
+    assert_eq!(report.images.len(), 2);
+
     // not a ground-truth folder at all
     expect_error(&pred, &tmp.path().join("nope"), &["nope", "not found"]);
     let junk = tmp.path().join("junk");

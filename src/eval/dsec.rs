@@ -196,6 +196,14 @@ pub fn read_timestamps_csv(path: &Path) -> Result<Vec<TimestampRow>> {
 /// Parse a `timestamps.txt` (one integer µs timestamp per line, blank lines skipped, surrounding
 /// whitespace tolerated). A bad line is an error naming the file and line.
 pub fn parse_timestamps_txt(text: &str, file: &Path) -> Result<Vec<i64>> {
+    Ok(parse_timestamps_txt_lines(text, file)?
+        .into_iter()
+        .map(|(t, _)| t)
+        .collect())
+}
+
+/// [`parse_timestamps_txt`] with the 1-based line of each timestamp.
+pub fn parse_timestamps_txt_lines(text: &str, file: &Path) -> Result<Vec<(i64, usize)>> {
     let mut out = Vec::new();
     for (i, raw) in text.lines().enumerate() {
         let line = raw.trim();
@@ -209,7 +217,7 @@ pub fn parse_timestamps_txt(text: &str, file: &Path) -> Result<Vec<i64>> {
                 i + 1
             )
         })?;
-        out.push(t);
+        out.push((t, i + 1));
     }
     Ok(out)
 }
@@ -347,7 +355,10 @@ impl SequenceLayout {
                 self.disparity_timestamps.display()
             );
         }
-        let ts = read_timestamps_txt(&self.disparity_timestamps)?;
+        let path = &self.disparity_timestamps;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read", path.display()))?;
+        let ts = parse_timestamps_txt_lines(&text, path)?;
         if ts.is_empty() {
             bail!("{}: no timestamps", self.disparity_timestamps.display());
         }
@@ -372,7 +383,7 @@ impl SequenceLayout {
         }
         let mut rows = Vec::with_capacity(ts.len());
         let mut seen: HashMap<i64, usize> = HashMap::new();
-        for (i, (t, gt)) in ts.iter().zip(&gts).enumerate() {
+        for ((t, line), gt) in ts.iter().zip(&gts) {
             let stem = gt.file_stem().map(|s| s.to_string_lossy().into_owned());
             let idx: u32 = stem
                 .as_deref()
@@ -383,18 +394,16 @@ impl SequenceLayout {
                         gt.display()
                     )
                 })?;
-            if let Some(prev) = seen.insert(*t, i) {
+            if let Some(prev) = seen.insert(*t, *line) {
                 bail!(
-                    "{}:{}: timestamp {t} is listed twice (also on line {})",
+                    "{}:{line}: timestamp {t} is listed twice (also on line {prev})",
                     self.disparity_timestamps.display(),
-                    i + 1,
-                    prev + 1
                 );
             }
             rows.push(TimestampRow {
                 timestamp_us: *t,
                 file_index: idx,
-                line: i + 1,
+                line: *line,
             });
         }
         Ok((

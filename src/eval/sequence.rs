@@ -229,6 +229,13 @@ pub fn plan(pred_root: &Path, gt_root: &Path) -> Result<EvalPlan> {
             let path = entry.path();
             let name = entry.file_name().to_string_lossy().into_owned();
             if path.is_dir() && !names.contains(name.as_str()) && !list_pngs(&path)?.is_empty() {
+                if let Some(seq) = seqs.iter().find(|s| s.name == name) {
+                    bail!(
+                        "{}: sequence {name} has predictions but no ground truth ({} is missing)",
+                        seq.path.display(),
+                        seq.path.join("disparity").join("event").display()
+                    );
+                }
                 bail!(
                     "{}: prediction folder with no ground-truth sequence of that name under {}",
                     path.display(),

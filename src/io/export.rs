@@ -305,6 +305,27 @@ pub fn auto_color_range(disparity: &[f32]) -> (f32, f32) {
     }
 }
 
+/// Parse a colour-map range option for the command line: `auto` (-> `None`, see
+/// [`auto_color_range`]), `LO:HI` or `LO..HI` in px (-> `Some`). The documented default of the
+/// commands is `0:100` ([`OFFICIAL_COLOR_RANGE`]).
+pub fn parse_color_range(text: &str) -> Result<Option<(f32, f32)>> {
+    let t = text.trim();
+    if t.eq_ignore_ascii_case("auto") {
+        return Ok(None);
+    }
+    let bad = || err!("colour-map range {text:?}: expected 'auto' or LO:HI in px, e.g. 0:100");
+    let (lo, hi) = t
+        .split_once("..")
+        .or_else(|| t.split_once(':'))
+        .ok_or_else(bad)?;
+    let lo: f32 = lo.trim().parse().map_err(|_| bad())?;
+    let hi: f32 = hi.trim().parse().map_err(|_| bad())?;
+    if !(lo.is_finite() && hi.is_finite() && hi > lo) {
+        bail!("colour-map range {text:?}: need finite LO < HI");
+    }
+    Ok(Some((lo, hi)))
+}
+
 /// The colour-map index of one disparity for the range `lo..hi` (see the module docs).
 pub fn colormap_index(d: f32, lo: f32, hi: f32) -> u8 {
     if d.is_nan() {
@@ -587,6 +608,16 @@ mod tests {
         assert_eq!(colormap_index(0.39, lo, hi), 0);
         assert_eq!(colormap_index(30.0, 10.0, 20.0), 255);
         assert_eq!(colormap_index(15.0, 10.0, 20.0), 127);
+    }
+
+    #[test]
+    fn color_range_option() {
+        assert_eq!(parse_color_range("auto").unwrap(), None);
+        assert_eq!(parse_color_range("0:100").unwrap(), Some((0.0, 100.0)));
+        assert_eq!(parse_color_range(" 2.5..40 ").unwrap(), Some((2.5, 40.0)));
+        for bad in ["", "100", "5:5", "9:1", "a:b", "0:inf", "0:100:3"] {
+            assert!(parse_color_range(bad).is_err(), "{bad:?}");
+        }
     }
 
     #[test]
