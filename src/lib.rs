@@ -7,7 +7,10 @@
 
 pub mod error;
 pub mod eval;
+pub mod gpu;
+pub mod graph;
 pub mod io;
+pub mod ops;
 pub mod tensor;
 
 pub use error::{Error, Result};
