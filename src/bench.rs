@@ -15,8 +15,14 @@ pub struct BenchCase {
 }
 
 impl BenchCase {
-    pub fn new(name: &str, build: impl Fn() -> Result<(Graph, Vec<(TensorId, Tensor)>)> + Send + Sync + 'static) -> BenchCase {
-        BenchCase { name: name.to_string(), build: Box::new(build) }
+    pub fn new(
+        name: &str,
+        build: impl Fn() -> Result<(Graph, Vec<(TensorId, Tensor)>)> + Send + Sync + 'static,
+    ) -> BenchCase {
+        BenchCase {
+            name: name.to_string(),
+            build: Box::new(build),
+        }
     }
 }
 
@@ -32,7 +38,17 @@ pub struct BenchResult {
 }
 
 /// A graph with one conv2d node on random inputs (weights as constants).
-pub fn conv2d_case(name: &str, cin: usize, cout: usize, h: usize, w: usize, kh: usize, kw: usize, stride: usize, act: Act) -> BenchCase {
+pub fn conv2d_case(
+    name: &str,
+    cin: usize,
+    cout: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    act: Act,
+) -> BenchCase {
     let (ph, pw) = (kh / 2, kw / 2);
     BenchCase::new(name, move || {
         let mut rng = Rng::new(1);
@@ -40,7 +56,11 @@ pub fn conv2d_case(name: &str, cin: usize, cout: usize, h: usize, w: usize, kh: 
         let x = g.input("x", &[1, cin, h, w]);
         let wt = g.constant("w", rng.tensor(&[cout, cin, kh, kw], 0.1));
         let b = g.constant("b", rng.tensor(&[cout], 0.1));
-        let y = g.op1("conv", Conv2d::new(stride, 0).pad2(ph, pw).with_bias().act(act), &[x, wt, b])?;
+        let y = g.op1(
+            "conv",
+            Conv2d::new(stride, 0).pad2(ph, pw).with_bias().act(act),
+            &[x, wt, b],
+        )?;
         g.mark_output(y);
         Ok((g, vec![(x, rng.tensor(&[1, cin, h, w], 1.0))]))
     })
@@ -49,17 +69,82 @@ pub fn conv2d_case(name: &str, cin: usize, cout: usize, h: usize, w: usize, kh: 
 /// The convolutions that dominate the network (issue 2's list).
 pub fn op_cases() -> Vec<BenchCase> {
     vec![
-        conv2d_case("conv2d 3x3 128->128 @120x160", 128, 128, 120, 160, 3, 3, 1, Act::None),
-        conv2d_case("conv2d 7x7 3->64 @480x640", 3, 64, 480, 640, 7, 7, 1, Act::None),
-        conv2d_case("conv2d 1x5 384->128 @120x160", 384, 128, 120, 160, 1, 5, 1, Act::Sigmoid),
-        conv2d_case("conv2d 5x1 384->128 @120x160", 384, 128, 120, 160, 5, 1, 1, Act::Tanh),
-        conv2d_case("conv2d 3x3 32->32 @480x640", 32, 32, 480, 640, 3, 3, 1, Act::None),
-        conv2d_case("conv2d 3x3 s2 64->128 @240x320", 64, 128, 240, 320, 3, 3, 2, Act::None),
+        conv2d_case(
+            "conv2d 3x3 128->128 @120x160",
+            128,
+            128,
+            120,
+            160,
+            3,
+            3,
+            1,
+            Act::None,
+        ),
+        conv2d_case(
+            "conv2d 7x7 3->64 @480x640",
+            3,
+            64,
+            480,
+            640,
+            7,
+            7,
+            1,
+            Act::None,
+        ),
+        conv2d_case(
+            "conv2d 1x5 384->128 @120x160",
+            384,
+            128,
+            120,
+            160,
+            1,
+            5,
+            1,
+            Act::Sigmoid,
+        ),
+        conv2d_case(
+            "conv2d 5x1 384->128 @120x160",
+            384,
+            128,
+            120,
+            160,
+            5,
+            1,
+            1,
+            Act::Tanh,
+        ),
+        conv2d_case(
+            "conv2d 3x3 32->32 @480x640",
+            32,
+            32,
+            480,
+            640,
+            3,
+            3,
+            1,
+            Act::None,
+        ),
+        conv2d_case(
+            "conv2d 3x3 s2 64->128 @240x320",
+            64,
+            128,
+            240,
+            320,
+            3,
+            3,
+            2,
+            Act::None,
+        ),
     ]
 }
 
 /// Time `case` on `backend`: `warmup` untimed runs then `reps` timed ones.
-pub fn run_case(backend: &Backend, case: &BenchCase, warmup: usize, reps: usize) -> Result<BenchResult> {
+pub fn run_case(
+    backend: &Backend,
+    case: &BenchCase,
+    warmup: usize,
+    reps: usize,
+) -> Result<BenchResult> {
     let (g, inputs) = (case.build)()?;
     let macs = g.macs();
     let bytes: u64 = g
@@ -111,7 +196,10 @@ pub fn run_case(backend: &Backend, case: &BenchCase, warmup: usize, reps: usize)
 }
 
 pub fn print_header() {
-    println!("{:<38} {:>11} {:>11} {:>9} {:>8}  timer", "case", "median", "min", "GFLOP/s", "GB/s");
+    println!(
+        "{:<38} {:>11} {:>11} {:>9} {:>8}  timer",
+        "case", "median", "min", "GFLOP/s", "GB/s"
+    );
 }
 
 pub fn print_row(r: &BenchResult) {

@@ -5,7 +5,11 @@ use bicmp::graph::Backend;
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bicmp", version, about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU")]
+#[command(
+    name = "bicmp",
+    version,
+    about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -20,6 +24,7 @@ struct BackendArg {
     backend: String,
 }
 
+#[allow(dead_code)] // used by the computing subcommands as they land
 impl BackendArg {
     fn get(&self) -> bicmp::Result<Backend> {
         Backend::from_name(&self.backend)
@@ -32,6 +37,8 @@ enum Cmd {
     Info,
     /// Benchmarks (GFLOP/s, GB/s) with the device named.
     Bench(BenchArgs),
+    /// Metrics of predicted disparity PNGs against DSEC ground truth.
+    Eval(bicmp::eval::cli::EvalArgs),
 }
 
 #[derive(Args)]
@@ -80,7 +87,10 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
         println!("backend: {}", b.describe());
         bicmp::bench::print_header();
         for c in &cases {
-            if a.filter.as_ref().is_some_and(|f| !c.name.contains(f.as_str())) {
+            if a.filter
+                .as_ref()
+                .is_some_and(|f| !c.name.contains(f.as_str()))
+            {
                 continue;
             }
             let r = bicmp::bench::run_case(b, c, 1, a.reps.max(1))?;
@@ -94,6 +104,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
     match cli.cmd {
         Cmd::Info => info(),
         Cmd::Bench(a) => bench(a),
+        Cmd::Eval(args) => bicmp::eval::cli::run(&args),
     }
 }
 
