@@ -1,12 +1,13 @@
 // Convex upsampling (ops::convex::ConvexUp): out[n, 0, r*y+i, r*x+j] =
 //   sum_k softmax_k(mask[n, k*r*r + i*r + j, y, x]) * r * disp[n, 0, y+ky-1, x+kx-1],
 // k = 3*ky + kx, disparity zero-padded; softmax with the max subtracted, products summed in k
-// order. One invocation per output pixel, along output rows.
+// order. One invocation per output pixel: wid.x along an output row, wid.y = output row,
+// wid.z = n. The rate is a define (a power of two becomes shifts: lavapipe scalarises vector
+// integer divisions).
 //!include common.wgsl
 
 struct Params {
-    h: u32, w: u32, rate: u32,
-    total: u32,  // N * (r*h) * (r*w)
+    h: u32, w: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
@@ -14,29 +15,26 @@ struct Params {
 @group(0) @binding(2) var<storage, read> Mask: array<f32>;
 @group(0) @binding(3) var<storage, read_write> Out: array<f32>;
 
-@compute @workgroup_size(256)
-fn convex_up(@builtin(local_invocation_index) lid: u32,
-             @builtin(workgroup_id) wid: vec3<u32>,
-             @builtin(num_workgroups) nwg: vec3<u32>) {
-    let o = linear_wg(wid, nwg) * 256u + lid;
-    if (o >= P.total) {
+const RATE: u32 = 4u;
+const WG: u32 = 64u;
+
+@compute @workgroup_size(WG)
+fn convex_up(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let wo = P.w * RATE;
+    let ox = wid.x * WG + lid;
+    if (ox >= wo) {
         return;
     }
-    let r = P.rate;
-    let wo = P.w * r;
-    let ho = P.h * r;
+    let oy = wid.y;
+    let n = wid.z;
     let hw = P.h * P.w;
-    let ox = o % wo;
-    let t = o / wo;
-    let oy = t % ho;
-    let n = t / ho;
-    let x = ox / r;
-    let j = ox - x * r;
-    let y = oy / r;
-    let i = oy - y * r;
+    let x = ox / RATE;
+    let j = ox - x * RATE;
+    let y = oy / RATE;
+    let i = oy - y * RATE;
     let q = y * P.w + x;
-    let m0 = (n * 9u * r * r + i * r + j) * hw + q;
-    let ms = r * r * hw;  // stride between neighbours k
+    let m0 = (n * 9u * RATE * RATE + i * RATE + j) * hw + q;
+    let ms = RATE * RATE * hw;  // stride between neighbours k
     var l: array<f32, 9>;
     var mx = Mask[m0];
     for (var k = 0u; k < 9u; k++) {
@@ -48,16 +46,18 @@ fn convex_up(@builtin(local_invocation_index) lid: u32,
         l[k] = exp(l[k] - mx);
         sum += l[k];
     }
-    let rf = f32(r);
+    let rf = f32(RATE);
     var acc = 0.0;
-    for (var k = 0u; k < 9u; k++) {
-        let yy = i32(y) + i32(k / 3u) - 1;
-        let xx = i32(x) + i32(k % 3u) - 1;
-        var v = 0.0;
-        if (yy >= 0 && yy < i32(P.h) && xx >= 0 && xx < i32(P.w)) {
-            v = rf * Disp[n * hw + u32(yy) * P.w + u32(xx)];
+    for (var ky = 0u; ky < 3u; ky++) {
+        let yy = i32(y + ky) - 1;
+        for (var kx = 0u; kx < 3u; kx++) {
+            let xx = i32(x + kx) - 1;
+            var v = 0.0;
+            if (yy >= 0 && yy < i32(P.h) && xx >= 0 && xx < i32(P.w)) {
+                v = rf * Disp[n * hw + u32(yy) * P.w + u32(xx)];
+            }
+            acc += (l[3u * ky + kx] / sum) * v;
         }
-        acc += (l[k] / sum) * v;
     }
-    Out[o] = acc;
+    Out[(n * P.h * RATE + oy) * wo + ox] = acc;
 }

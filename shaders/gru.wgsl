@@ -1,12 +1,15 @@
 // SepConvGRU gate math (ops::gru). zr = cat[z, r] (sigmoid already applied by the conv).
-// Workgroups run along the pixels of one output row (n, c): wid.y = n * c_out + c.
+// One invocation per output element (or per 4 consecutive ones in the *4 entries, used when
+// the plane size is a multiple of 4: one vec4 load per lane instead of four); wid.x along the
+// pixels of one output channel plane, wid.y = channel, wid.z = n: no integer division (lavapipe
+// scalarises vector divisions). P.p counts elements (vec4s in the *4 entries) per plane.
 //!include common.wgsl
 
 const WG: u32 = 256u;
 
 // ---- gru_rh: out = cat[r*h, x] -------------------------------------------------------------
 struct RhParams {
-    p: u32,       // pixels per channel
+    p: u32,       // pixels (or vec4s) per channel
     ch: u32,      // hidden channels (zr has 2*ch)
     c_out: u32,   // ch + cx
     hc: u32,      // channels of the tensor holding h (hx: c_out, separate h: ch)
@@ -26,16 +29,37 @@ fn gru_rh(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid:
     if (k >= RP.p) {
         return;
     }
-    let row = wid.y;
-    let n = row / RP.c_out;
-    let c = row - n * RP.c_out;
+    let c = wid.y;
+    let n = wid.z;
     var v: f32;
     if (c < RP.ch) {
         v = ZR[(n * 2u * RP.ch + RP.ch + c) * RP.p + k] * Hs[(n * RP.hc + c) * RP.p + k];
     } else {
         v = Xs[(n * RP.xc + RP.xoff + c - RP.ch) * RP.p + k];
     }
-    Out[row * RP.p + k] = v;
+    Out[(n * RP.c_out + c) * RP.p + k] = v;
+}
+
+@group(0) @binding(1) var<storage, read> ZR4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> Hs4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> Xs4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> Out4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn gru_rh4(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let k = wid.x * WG + lid;
+    if (k >= RP.p) {
+        return;
+    }
+    let c = wid.y;
+    let n = wid.z;
+    var v: vec4<f32>;
+    if (c < RP.ch) {
+        v = ZR4[(n * 2u * RP.ch + RP.ch + c) * RP.p + k] * Hs4[(n * RP.hc + c) * RP.p + k];
+    } else {
+        v = Xs4[(n * RP.xc + RP.xoff + c - RP.ch) * RP.p + k];
+    }
+    Out4[(n * RP.c_out + c) * RP.p + k] = v;
 }
 
 // ---- gru_update: h' = (1-z)*h + z*q, optionally followed by x ------------------------------
@@ -58,9 +82,8 @@ fn gru_update(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
     if (k >= UP.p) {
         return;
     }
-    let row = wid.y;
-    let n = row / UP.c_out;
-    let c = row - n * UP.c_out;
+    let c = wid.y;
+    let n = wid.z;
     let hv = HX[(n * UP.chx + c) * UP.p + k];
     var v = hv;
     if (c < UP.ch) {
@@ -68,5 +91,28 @@ fn gru_update(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
         let q = Q[(n * UP.ch + c) * UP.p + k];
         v = (1.0 - z) * hv + z * q;
     }
-    Hn[row * UP.p + k] = v;
+    Hn[(n * UP.c_out + c) * UP.p + k] = v;
+}
+
+@group(0) @binding(1) var<storage, read> Z4: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> HX4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> Q4: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> Hn4: array<vec4<f32>>;
+
+@compute @workgroup_size(WG)
+fn gru_update4(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let k = wid.x * WG + lid;
+    if (k >= UP.p) {
+        return;
+    }
+    let c = wid.y;
+    let n = wid.z;
+    let hv = HX4[(n * UP.chx + c) * UP.p + k];
+    var v = hv;
+    if (c < UP.ch) {
+        let z = Z4[(n * 2u * UP.ch + c) * UP.p + k];
+        let q = Q4[(n * UP.ch + c) * UP.p + k];
+        v = (1.0 - z) * hv + z * q;
+    }
+    Hn4[(n * UP.c_out + c) * UP.p + k] = v;
 }

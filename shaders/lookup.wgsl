@@ -4,29 +4,26 @@
 
 // ---- pyramid level 0: [N,G,D,H,W] -> [N*H*W, G, D] ----------------------------------------
 struct PermuteParams {
-    total: u32, g: u32, d: u32, hw: u32,
+    g: u32, d: u32, hw: u32,
 }
 
 @group(0) @binding(0) var<uniform> PP: PermuteParams;
 @group(0) @binding(1) var<storage, read> Vol: array<f32>;
 @group(0) @binding(2) var<storage, read_write> L0: array<f32>;
 
-// One invocation per input element, in input order (coalesced loads).
+// Workgroups along the pixels of one input plane: wid.y = g * D + d, wid.z = n (no per-element
+// integer division: lavapipe scalarises vector divisions).
 @compute @workgroup_size(256)
-fn pyr_permute(@builtin(local_invocation_index) lid: u32,
-               @builtin(workgroup_id) wid: vec3<u32>,
-               @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_wg(wid, nwg) * 256u + lid;
-    if (i >= PP.total) {
+fn pyr_permute(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let q = wid.x * 256u + lid;
+    if (q >= PP.hw) {
         return;
     }
-    let q = i % PP.hw;
-    let t = i / PP.hw;
-    let d = t % PP.d;
-    let t2 = t / PP.d;
-    let g = t2 % PP.g;
-    let n = t2 / PP.g;
-    L0[((n * PP.hw + q) * PP.g + g) * PP.d + d] = Vol[i];
+    let row = wid.y;
+    let n = wid.z;
+    let g = row / PP.d;
+    let d = row - g * PP.d;
+    L0[((n * PP.hw + q) * PP.g + g) * PP.d + d] = Vol[(n * PP.g * PP.d + row) * PP.hw + q];
 }
 
 // ---- pyramid level l+1 from level l: avg_pool [1,2] along D --------------------------------
@@ -52,7 +49,6 @@ fn pyr_halve(@builtin(local_invocation_index) lid: u32,
 
 // ---- lookup of one volume ------------------------------------------------------------------
 struct LookupParams {
-    np: u32,       // N*H*W pixels
     hw: u32,
     g: u32,        // groups of this volume
     d: u32,        // disparities of this level (>= 2)
@@ -74,19 +70,17 @@ fn bin(base: u32, i: f32, dm1: f32) -> f32 {
     return 0.0;
 }
 
-// One invocation per (group, pixel), pixels fastest; 2r+1 taps each.
+// One invocation per (n, group, pixel): wid.x along the pixels, wid.y = group, wid.z = n;
+// 2r+1 taps each, stored along the pixels of consecutive output channels.
 @compute @workgroup_size(64)
-fn lookup(@builtin(local_invocation_index) lid: u32,
-          @builtin(workgroup_id) wid: vec3<u32>,
-          @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_wg(wid, nwg) * 64u + lid;
-    if (i >= LP.np * LP.g) {
+fn lookup(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>) {
+    let q = wid.x * 64u + lid;
+    if (q >= LP.hw) {
         return;
     }
-    let g = i / LP.np;
-    let p = i - g * LP.np;
-    let n = p / LP.hw;
-    let q = p - n * LP.hw;
+    let g = wid.y;
+    let n = wid.z;
+    let p = n * LP.hw + q;
     let base = (p * LP.g + g) * LP.d;
     let dm1 = f32(LP.d - 1u);
     let x0 = Disp[p] * LP.scale;

@@ -7,11 +7,11 @@
 //! exponentials; the 9 products are summed in k order.
 //!
 //! GPU: `shaders/convex_up.wgsl`, one invocation per output pixel, along output rows
-//! (coalesced stores).
+//! (coalesced stores); the rate is a pipeline define (an op parameter, not a shape).
 
 use super::want_rank;
 use crate::error::Result;
-use crate::gpu::{grid, Kernel, Params};
+use crate::gpu::{Kernel, Params};
 use crate::graph::{gpu::Encoder, GpuIo, Op};
 use crate::tensor::shape_str;
 use crate::Tensor;
@@ -117,13 +117,18 @@ impl Op for ConvexUp {
 
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let s = &io.inputs[0].shape;
-        let total = io.outputs[0].numel();
-        let p = Params::new().u(s[2]).u(s[3]).u(self.rate).u(total);
+        let (n, h, w) = (s[0], s[2], s[3]);
+        let p = Params::new().u(h).u(w);
+        let wg = [
+            super::lookup::wg_count(enc, w * self.rate, 64)?,
+            (h * self.rate) as u32,
+            n as u32,
+        ];
         enc.dispatch(
-            &Kernel::new("convex_up.wgsl", "convex_up"),
+            &Kernel::new("convex_up.wgsl", "convex_up").define("RATE", self.rate as i64),
             p.words(),
             &[io.inputs[0].buf, io.inputs[1].buf, io.outputs[0].buf],
-            grid(total.div_ceil(256) as u64)?,
+            wg,
         )
     }
 
@@ -131,6 +136,32 @@ impl Op for ConvexUp {
         // 9 weighted products per output (the softmax's 9 exponentials aside).
         9 * outputs[0].iter().product::<usize>() as u64
     }
+}
+
+/// Benchmarks at the 480x640 network shapes: stage 1 (60x80 -> 240x320) and stage 2
+/// (120x160 -> 480x640).
+pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
+    [
+        ("convex_up x4 60x80 -> 240x320", 60, 80),
+        ("convex_up x4 120x160 -> 480x640", 120, 160),
+    ]
+    .into_iter()
+    .map(|(name, h, w)| {
+        crate::bench::BenchCase::new(name, move || {
+            let mut rng = crate::ops::Rng::new(1);
+            let mut g = crate::graph::Graph::new();
+            let d = g.input("disp", &[1, 1, h, w]);
+            let m = g.input("mask", &[1, 144, h, w]);
+            let o = g.op1("up", ConvexUp::new(4), &[d, m])?;
+            g.mark_output(o);
+            let ins = vec![
+                (d, rng.tensor(&[1, 1, h, w], 10.0)),
+                (m, rng.tensor(&[1, 144, h, w], 0.3)),
+            ];
+            Ok((g, ins))
+        })
+    })
+    .collect()
 }
 
 #[cfg(test)]

@@ -17,8 +17,9 @@
 //!
 //! Rounding follows PyTorch: `r·h`; `((1−z)·h) + (z·q)`, each operation rounded to f32.
 //!
-//! GPU: `shaders/gru.wgsl`, one invocation per output element; workgroups along the pixels of
-//! one (n, channel) row, so there is no per-element index division.
+//! GPU: `shaders/gru.wgsl`, one invocation per output element (per vec4 of them when the
+//! plane size is a multiple of 4, as at every network size); workgroups along the pixels of one
+//! (n, channel) plane, so there is no per-element index division.
 
 use super::want_rank;
 use crate::bail;
@@ -58,17 +59,34 @@ fn same_nhw(what: &str, s: &[usize], g: &[usize; 4]) -> std::result::Result<usiz
     Ok(s[1])
 }
 
-/// Workgroups for one invocation per element of [rows, p]: x along p, y = row.
-fn rows_grid(enc: &Encoder<'_>, rows: usize, p: usize) -> Result<[u32; 3]> {
+/// Kernel and workgroups for one invocation per element of [n, c, p] (x along p, y = c, z = n),
+/// with the vec4 entry point when the planes are whole vec4s; returns the per-plane count.
+fn plane_grid(
+    enc: &Encoder<'_>,
+    entry: &'static str,
+    entry4: &'static str,
+    n: usize,
+    c: usize,
+    p: usize,
+) -> Result<(Kernel, usize, [u32; 3])> {
+    let (entry, p) = if p % 4 == 0 {
+        (entry4, p / 4)
+    } else {
+        (entry, p)
+    };
     let maxd = enc.limits().max_compute_workgroups_per_dimension as usize;
     let x = p.div_ceil(WG);
-    if x > maxd || rows > maxd {
+    if x > maxd || c > maxd || n > maxd {
         bail!(
-            "node '{}': {rows} rows of {p} pixels exceed the dispatch limit",
+            "node '{}': {n} x {c} planes of {p} elements exceed the dispatch limit",
             enc.node_name()
         );
     }
-    Ok([x as u32, rows as u32, 1])
+    Ok((
+        Kernel::new("gru.wgsl", entry),
+        p,
+        [x as u32, c as u32, n as u32],
+    ))
 }
 
 /// `cat[r·h, x]` from `zr = cat[z, r]` and `hx = cat[h, x]` (2 inputs) or `h`, `x` (3 inputs).
@@ -149,10 +167,10 @@ impl Op for GruRh {
         } else {
             (io.inputs[1].buf, ch, io.inputs[2].buf, c_out - ch, 0)
         };
+        let (k, p, wg) = plane_grid(enc, "gru_rh", "gru_rh4", n, c_out, p)?;
         let prm = Params::new().u(p).u(ch).u(c_out).u(hc).u(xc).u(xoff);
-        let wg = rows_grid(enc, n * c_out, p)?;
         enc.dispatch(
-            &Kernel::new("gru.wgsl", "gru_rh"),
+            &k,
             prm.words(),
             &[io.inputs[0].buf, hbuf, xbuf, io.outputs[0].buf],
             wg,
@@ -245,10 +263,10 @@ impl Op for GruUpdate {
         let p = h * w;
         let chx = io.inputs[1].shape[1];
         let c_out = io.outputs[0].shape[1];
+        let (k, p, wg) = plane_grid(enc, "gru_update", "gru_update4", n, c_out, p)?;
         let prm = Params::new().u(p).u(ch).u(c_out).u(chx);
-        let wg = rows_grid(enc, n * c_out, p)?;
         enc.dispatch(
-            &Kernel::new("gru.wgsl", "gru_update"),
+            &k,
             prm.words(),
             &[
                 io.inputs[0].buf,
@@ -259,6 +277,52 @@ impl Op for GruUpdate {
             wg,
         )
     }
+}
+
+/// Benchmarks at the 480x640 stage-2 shapes (120x160, hidden 128, x 256).
+pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
+    use crate::bench::BenchCase;
+    let (h, w) = (120, 160);
+    let unit = |r: &mut crate::ops::Rng, shape: &[usize]| {
+        let mut t = r.tensor(shape, 1.0);
+        t.data.iter_mut().for_each(|v| *v = v.abs());
+        t
+    };
+    let mut v = vec![BenchCase::new("gru_rh 128+256 @120x160", move || {
+        let mut rng = crate::ops::Rng::new(1);
+        let mut g = crate::graph::Graph::new();
+        let zr = g.input("zr", &[1, 256, h, w]);
+        let hx = g.input("hx", &[1, 384, h, w]);
+        let o = g.op1("rh", GruRh, &[zr, hx])?;
+        g.mark_output(o);
+        let ins = vec![
+            (zr, unit(&mut rng, &[1, 256, h, w])),
+            (hx, rng.tensor(&[1, 384, h, w], 1.0)),
+        ];
+        Ok((g, ins))
+    })];
+    for (name, carry) in [
+        ("gru_update carry_x 128+256 @120x160", true),
+        ("gru_update h only 128 @120x160", false),
+    ] {
+        v.push(BenchCase::new(name, move || {
+            let mut rng = crate::ops::Rng::new(1);
+            let mut g = crate::graph::Graph::new();
+            let chx = if carry { 384 } else { 128 };
+            let zr = g.input("zr", &[1, 256, h, w]);
+            let hx = g.input("hx", &[1, chx, h, w]);
+            let q = g.input("q", &[1, 128, h, w]);
+            let o = g.op1("update", GruUpdate { carry_x: carry }, &[zr, hx, q])?;
+            g.mark_output(o);
+            let ins = vec![
+                (zr, unit(&mut rng, &[1, 256, h, w])),
+                (hx, rng.tensor(&[1, chx, h, w], 1.0)),
+                (q, rng.tensor(&[1, 128, h, w], 1.0)),
+            ];
+            Ok((g, ins))
+        }));
+    }
+    v
 }
 
 #[cfg(test)]
@@ -369,7 +433,13 @@ mod tests {
 
     #[test]
     fn gpu_matches_cpu() {
-        for &(n, ch, cx, h, w) in &[(1, 128, 256, 7, 13), (2, 5, 3, 9, 31), (1, 3, 1, 1, 300)] {
+        // Plane sizes 91 and 279 (scalar entries), 300 and 4*17 (vec4 entries).
+        for &(n, ch, cx, h, w) in &[
+            (1, 128, 256, 7, 13),
+            (2, 5, 3, 9, 31),
+            (1, 3, 1, 1, 300),
+            (2, 7, 5, 4, 17),
+        ] {
             check_op(
                 Case::new(GruRh)
                     .input_fn(&[n, 2 * ch, h, w], sigmoid_input)

@@ -9,9 +9,10 @@
 //! Rounding follows PyTorch: each product is rounded to f32, the products are summed in
 //! channel order, and the sum is divided by `Cg` (`mean` = sum / count).
 //!
-//! GPU: `shaders/gwc.wgsl`, one invocation per (n, g, y, x) computing every disparity in
-//! blocks of `DB` (the reference value of a channel feeds `DB` products per load); invocations
-//! run along x so loads and stores are coalesced.
+//! GPU: `shaders/gwc.wgsl`, one invocation per (n, g, y, 4 x's) running through the
+//! disparities 4 at a time with 16 accumulators: per channel 4 reference and 7 target loads
+//! feed 16 products. (Measured on lavapipe: 4x4 blocks beat 8x4, 8x8, 16x4 and 4x8, which
+//! spill; branch-free clamped loads beat guarded ones.)
 
 use super::want_rank;
 use crate::error::Result;
@@ -89,31 +90,31 @@ impl Op for Gwc {
         let cg = c / g;
         let plane = h * w;
         let (r, t) = (&inputs[0].data, &inputs[1].data);
-        // One output plane per (n, g, d): accumulate products channel by channel (the same
-        // order as PyTorch's mean over the group's channels), then divide.
+        // One task per (n, g); row by row (the group's 16 reference and target rows stay in
+        // L1 across all disparities). Products are accumulated channel by channel, the order of
+        // PyTorch's mean over the group's channels, then divided.
+        let div = cg as f32;
         outputs[0]
             .data
-            .par_chunks_mut(plane)
+            .par_chunks_mut(dn * plane)
             .enumerate()
             .for_each(|(idx, out)| {
-                let d = idx % dn;
-                let gi = (idx / dn) % g;
-                let n = idx / (dn * g);
-                for ci in 0..cg {
-                    let ch = (n * c + gi * cg + ci) * plane;
-                    for y in 0..h {
-                        let rr = &r[ch + y * w..ch + (y + 1) * w];
-                        let tt = &t[ch + y * w..ch + (y + 1) * w];
-                        let o = &mut out[y * w..(y + 1) * w];
-                        for x in d..w {
-                            o[x] += rr[x] * tt[x - d];
-                        }
-                    }
-                }
-                let div = cg as f32;
+                let (n, gi) = (idx / g, idx % g);
+                let ch0 = (n * c + gi * cg) * plane;
                 for y in 0..h {
-                    for v in &mut out[y * w + d.min(w)..(y + 1) * w] {
-                        *v /= div;
+                    for d in 0..dn.min(w) {
+                        let o = &mut out[d * plane + y * w..][..w];
+                        for ci in 0..cg {
+                            let base = ch0 + ci * plane + y * w;
+                            let rr = &r[base + d..base + w];
+                            let tt = &t[base..base + w - d];
+                            for ((ov, &a), &b) in o[d..].iter_mut().zip(rr).zip(tt) {
+                                *ov += a * b;
+                            }
+                        }
+                        for v in &mut o[d..] {
+                            *v /= div;
+                        }
                     }
                 }
             });
@@ -122,7 +123,9 @@ impl Op for Gwc {
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let [n, c, h, w] =
             geo(self, &io.inputs[0].shape, &io.inputs[1].shape).map_err(crate::Error)?;
-        let per_img = self.groups * h * w;
+        const XB: usize = 4; // x's per invocation: `XB` in shaders/gwc.wgsl
+        let nxb = w.div_ceil(XB);
+        let per_img = self.groups * h * nxb;
         let p = Params::new()
             .u(c)
             .u(h)
@@ -130,6 +133,7 @@ impl Op for Gwc {
             .u(self.groups)
             .u(c / self.groups)
             .u(self.max_disp)
+            .u(nxb)
             .u(per_img);
         let mut wg = grid(per_img.div_ceil(64) as u64)?;
         wg[2] = n as u32;
@@ -140,6 +144,31 @@ impl Op for Gwc {
             wg,
         )
     }
+}
+
+/// Benchmarks at the 480x640 network shapes (1/8: 60x80, D=16; 1/4: 120x160, D=32).
+pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
+    [
+        ("gwc 128ch D16 @60x80", 60, 80, 16),
+        ("gwc 128ch D32 @120x160", 120, 160, 32),
+    ]
+    .into_iter()
+    .map(|(name, h, w, d)| {
+        crate::bench::BenchCase::new(name, move || {
+            let mut rng = crate::ops::Rng::new(1);
+            let mut g = crate::graph::Graph::new();
+            let r = g.input("ref", &[1, 128, h, w]);
+            let t = g.input("tgt", &[1, 128, h, w]);
+            let v = g.op1("gwc", Gwc::new(8, d), &[r, t])?;
+            g.mark_output(v);
+            let ins = vec![
+                (r, rng.tensor(&[1, 128, h, w], 1.0)),
+                (t, rng.tensor(&[1, 128, h, w], 1.0)),
+            ];
+            Ok((g, ins))
+        })
+    })
+    .collect()
 }
 
 #[cfg(test)]
@@ -215,6 +244,7 @@ mod tests {
             (2, 16, 5, 13, 8, 32),
             (1, 12, 3, 70, 3, 5),
             (1, 128, 3, 5, 8, 16),
+            (1, 16, 4, 11, 2, 9),
         ] {
             check_op(
                 Case::new(Gwc::new(g, dn))

@@ -37,6 +37,18 @@ use crate::tensor::shape_str;
 use crate::Tensor;
 use rayon::prelude::*;
 
+/// Workgroups of `wg` invocations along `n` elements of one row of a 3-D dispatch.
+pub(crate) fn wg_count(enc: &Encoder<'_>, n: usize, wg: usize) -> Result<u32> {
+    let x = n.div_ceil(wg);
+    if x > enc.limits().max_compute_workgroups_per_dimension as usize {
+        crate::bail!(
+            "node '{}': {n} pixels per image are over the dispatch limit",
+            enc.node_name()
+        );
+    }
+    Ok(x as u32)
+}
+
 /// Average-pooling pyramid along D, stored pixel-major.
 #[derive(Clone, Debug)]
 pub struct DispPyramid {
@@ -83,18 +95,32 @@ impl Op for DispPyramid {
         let s = &inputs[0].shape;
         let (g, d, hw) = (s[1], s[2], s[3] * s[4]);
         let v = &inputs[0].data;
-        outputs[0]
-            .data
-            .par_chunks_mut(g * d)
-            .enumerate()
-            .for_each(|(p, row)| {
-                let (n, q) = (p / hw, p % hw);
-                for gi in 0..g {
-                    for di in 0..d {
-                        row[gi * d + di] = v[((n * g + gi) * d + di) * hw + q];
+        // Blocks of 64 pixels (of one image): each (g, d) plane is read 64 values at a time.
+        const PB: usize = 64;
+        let n_img = s[0];
+        let mut blocks = Vec::new();
+        for n in 0..n_img {
+            for q0 in (0..hw).step_by(PB) {
+                blocks.push((n, q0, PB.min(hw - q0)));
+            }
+        }
+        let mut rest = outputs[0].data.as_mut_slice();
+        let mut chunks = Vec::with_capacity(blocks.len());
+        for &(n, q0, len) in &blocks {
+            let (a, b) = rest.split_at_mut(len * g * d);
+            chunks.push((a, n, q0, len));
+            rest = b;
+        }
+        chunks.into_par_iter().for_each(|(out, n, q0, len)| {
+            for gi in 0..g {
+                for di in 0..d {
+                    let src = &v[((n * g + gi) * d + di) * hw + q0..][..len];
+                    for (k, &x) in src.iter().enumerate() {
+                        out[(k * g + gi) * d + di] = x;
                     }
                 }
-            });
+            }
+        });
         for l in 1..self.levels {
             let (prev, rest) = outputs.split_at_mut(l);
             let src = &prev[l - 1].data;
@@ -109,13 +135,12 @@ impl Op for DispPyramid {
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let s = &io.inputs[0].shape;
         let (g, d, hw) = (s[1], s[2], s[3] * s[4]);
-        let total = io.inputs[0].numel();
-        let p = Params::new().u(total).u(g).u(d).u(hw);
+        let p = Params::new().u(g).u(d).u(hw);
         enc.dispatch(
             &Kernel::new("lookup.wgsl", "pyr_permute"),
             p.words(),
             &[io.inputs[0].buf, io.outputs[0].buf],
-            grid(total.div_ceil(256) as u64)?,
+            [wg_count(enc, hw, 256)?, (g * d) as u32, s[0] as u32],
         )?;
         for l in 1..self.levels {
             let n_out = io.outputs[l].numel();
@@ -172,7 +197,33 @@ pub fn sample_1d(v: &[f32], x: f32) -> f32 {
     // The official binary's grid_sample (AVX2 build, GCC contracting `a*b + c`) computes
     // `fma(v1, w, v0*e)`; with it case 2's lookups match bit for bit (separate roundings are
     // off by up to 3e-8 on 2791 of 51840 values).
-    at(i0 + 1.0).mul_add(w, at(i0) * e)
+    fma_f32(at(i0 + 1.0), w, at(i0) * e)
+}
+
+/// `a·b + c` with one rounding, like `f32::mul_add`, but without a libm call on targets
+/// without hardware FMA (there `mul_add` costs tens of ns). The product is exact in f64; the
+/// f64 sum is rounded to odd (its exact error from TwoSum decides the last bit), which makes the
+/// final rounding to f32 correct (53 >= 24 + 2 bits).
+#[inline]
+pub fn fma_f32(a: f32, b: f32, c: f32) -> f32 {
+    let p = a as f64 * b as f64;
+    let cd = c as f64;
+    let s = p + cd;
+    if !s.is_finite() {
+        return s as f32;
+    }
+    let bv = s - p;
+    let err = (p - (s - bv)) + (cd - bv);
+    let mut bits = s.to_bits();
+    if err != 0.0 && bits & 1 == 0 {
+        // Round to odd: move |s| one ulp towards the exact value.
+        if (err > 0.0) == (s > 0.0) {
+            bits += 1;
+        } else {
+            bits -= 1;
+        }
+    }
+    f64::from_bits(bits) as f32
 }
 
 impl Op for Lookup {
@@ -231,33 +282,34 @@ impl Op for Lookup {
     fn cpu(&self, inputs: &[&Tensor], outputs: &mut [Tensor]) {
         let ds = &inputs[0].shape;
         let hw = ds[2] * ds[3];
-        let c_total = outputs[0].shape[1];
         let t = self.taps();
-        // Output channel -> (volume, group, tap).
-        let mut chans = Vec::with_capacity(c_total);
-        for (i, v) in inputs[1..].iter().enumerate() {
-            for g in 0..v.shape[1] {
-                for k in 0..t {
-                    chans.push((i, g, k));
+        // The 2r+1 tap planes of one (n, volume, group) are contiguous in the output: one task
+        // each, pixel by pixel.
+        let mut groups = Vec::new();
+        for n in 0..ds[0] {
+            for (i, v) in inputs[1..].iter().enumerate() {
+                for g in 0..v.shape[1] {
+                    groups.push((n, i, g));
                 }
             }
         }
         let disp = &inputs[0].data;
         outputs[0]
             .data
-            .par_chunks_mut(hw)
-            .enumerate()
-            .for_each(|(nc, out)| {
-                let (n, c) = (nc / c_total, nc % c_total);
-                let (i, g, k) = chans[c];
+            .par_chunks_mut(t * hw)
+            .zip(groups)
+            .for_each(|(out, (n, i, g))| {
                 let vol = inputs[1 + i];
                 let (gn, dn) = (vol.shape[1], vol.shape[3]);
-                let dx = k as f32 - self.radius as f32;
                 let scale = self.level_scales[i];
-                for (q, o) in out.iter_mut().enumerate() {
+                for q in 0..hw {
                     let p = n * hw + q;
-                    let row = &vol.data[(p * gn + g) * dn..(p * gn + g + 1) * dn];
-                    *o = sample_1d(row, dx + disp[p] * scale);
+                    let row = &vol.data[(p * gn + g) * dn..][..dn];
+                    let x0 = disp[p] * scale;
+                    for k in 0..t {
+                        let dx = k as f32 - self.radius as f32;
+                        out[k * hw + q] = sample_1d(row, dx + x0);
+                    }
                 }
             });
     }
@@ -265,13 +317,11 @@ impl Op for Lookup {
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let ds = &io.inputs[0].shape;
         let hw = ds[2] * ds[3];
-        let np = ds[0] * hw;
         let c_total = io.outputs[0].shape[1];
         let mut c_off = 0;
         for (i, v) in io.inputs[1..].iter().enumerate() {
             let (g, d) = (v.shape[1], v.shape[3]);
             let p = Params::new()
-                .u(np)
                 .u(hw)
                 .u(g)
                 .u(d)
@@ -283,7 +333,7 @@ impl Op for Lookup {
                 &Kernel::new("lookup.wgsl", "lookup"),
                 p.words(),
                 &[io.inputs[0].buf, v.buf, io.outputs[0].buf],
-                grid((np * g).div_ceil(64) as u64)?,
+                [wg_count(enc, hw, 64)?, g as u32, ds[0] as u32],
             )?;
             c_off += g * self.taps();
         }
@@ -294,6 +344,61 @@ impl Op for Lookup {
         // Two multiply-adds per tap.
         2 * outputs[0].iter().product::<usize>() as u64
     }
+}
+
+/// Benchmarks at the 480x640 network shapes: the pyramids (built once per stage) and the
+/// lookups (6 per stage): stage 1 = 2 volumes x 2 levels at 60x80, stage 2 = 3 levels at
+/// 120x160.
+pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
+    use crate::bench::BenchCase;
+    use crate::graph::Graph;
+    use crate::ops::Rng;
+    let mut v = Vec::new();
+    for (name, h, w, d, levels) in [
+        ("disp_pyramid 8x16 2 levels @60x80", 60, 80, 16, 2),
+        ("disp_pyramid 8x32 3 levels @120x160", 120, 160, 32, 3),
+    ] {
+        v.push(BenchCase::new(name, move || {
+            let mut rng = Rng::new(1);
+            let mut g = Graph::new();
+            let x = g.input("vol", &[1, 8, d, h, w]);
+            for o in g.op("pyr", DispPyramid::new(levels), &[x])? {
+                g.mark_output(o);
+            }
+            Ok((g, vec![(x, rng.tensor(&[1, 8, d, h, w], 1.0))]))
+        }));
+    }
+    let stage1: Vec<(usize, f32)> = vec![(16, 1.0), (16, 1.0), (8, 0.5), (8, 0.5)];
+    let stage2: Vec<(usize, f32)> = vec![(32, 1.0), (16, 0.5), (8, 0.25)];
+    for (name, h, w, vols, dmax) in [
+        ("lookup stage 1 (288 ch) @60x80", 60, 80, stage1, 16.0),
+        ("lookup stage 2 (216 ch) @120x160", 120, 160, stage2, 32.0),
+    ] {
+        v.push(BenchCase::new(name, move || {
+            let mut rng = Rng::new(1);
+            let mut g = Graph::new();
+            let np = h * w;
+            let disp = g.input("disp", &[1, 1, h, w]);
+            let mut ins = vec![(
+                disp,
+                Tensor {
+                    shape: vec![1, 1, h, w],
+                    data: (0..np).map(|_| rng.uniform() * dmax).collect(),
+                },
+            )];
+            let mut ids = vec![disp];
+            for (i, &(d, _)) in vols.iter().enumerate() {
+                let t = g.input(&format!("vol{i}"), &[np, 8, 1, d]);
+                ins.push((t, rng.tensor(&[np, 8, 1, d], 1.0)));
+                ids.push(t);
+            }
+            let scales: Vec<f32> = vols.iter().map(|v| v.1).collect();
+            let o = g.op1("lookup", Lookup::new(4, &scales), &ids)?;
+            g.mark_output(o);
+            Ok((g, ins))
+        }));
+    }
+    v
 }
 
 #[cfg(test)]
@@ -399,6 +504,28 @@ mod tests {
             }
             c0 += g * 9;
         }
+    }
+
+    #[test]
+    fn fma_f32_is_correctly_rounded() {
+        let mut rng = Rng::new(17);
+        let mut n_diff_unfused = 0;
+        for i in 0..200_000 {
+            // Mixed magnitudes, and c close to -a*b (cancellation) in a third of the cases.
+            let a = rng.sym(4.0) * 2f32.powi(rng.below(20) as i32 - 10);
+            let b = rng.sym(4.0);
+            let c = if i % 3 == 0 {
+                -(a * b) * (1.0 + rng.sym(1e-6))
+            } else {
+                rng.sym(8.0)
+            };
+            let want = a.mul_add(b, c);
+            assert_eq!(fma_f32(a, b, c).to_bits(), want.to_bits(), "{a} {b} {c}");
+            n_diff_unfused += (a * b + c != want) as usize;
+        }
+        // The test would be vacuous if fused and unfused results never differed.
+        assert!(n_diff_unfused > 1000, "{n_diff_unfused}");
+        assert!(fma_f32(f32::MAX, 2.0, 0.0).is_infinite());
     }
 
     #[test]
