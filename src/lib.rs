@@ -8,6 +8,7 @@
 pub mod error;
 pub mod io;
 pub mod tensor;
+pub mod weights;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;

@@ -4,7 +4,11 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bicmp", version, about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU")]
+#[command(
+    name = "bicmp",
+    version,
+    about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -14,6 +18,7 @@ struct Cli {
 enum Cmd {
     /// Placeholder until the engine lands.
     Version,
+    Weights(bicmp::weights::cli::WeightsArgs),
 }
 
 fn run(cli: Cli) -> bicmp::Result<()> {
@@ -22,6 +27,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
             println!("bicmp {}", env!("CARGO_PKG_VERSION"));
             Ok(())
         }
+        Cmd::Weights(a) => bicmp::weights::cli::run(a),
     }
 }
 
