@@ -214,6 +214,10 @@ pub fn describe(p: &Pickle, v: &Value) -> String {
     describe_at(p, v, 0)
 }
 
+fn count(n: usize, one: &str, many: &str) -> String {
+    format!("{n} {}", if n == 1 { one } else { many })
+}
+
 fn describe_at(p: &Pickle, v: &Value, depth: usize) -> String {
     match v {
         Value::None => "None".into(),
@@ -228,16 +232,20 @@ fn describe_at(p: &Pickle, v: &Value, depth: usize) -> String {
         Value::Bytes(b) => format!("bytes ({} bytes)", b.len()),
         Value::Obj(i) => match p.objs.get(*i) {
             None => "?".into(),
-            Some(Obj::List(x)) => format!("list ({} items)", x.len()),
-            Some(Obj::Tuple(x)) => format!("tuple ({} items)", x.len()),
-            Some(Obj::Set(x)) => format!("set ({} items)", x.len()),
+            Some(Obj::List(x)) => format!("list ({})", count(x.len(), "item", "items")),
+            Some(Obj::Tuple(x)) => format!("tuple ({})", count(x.len(), "item", "items")),
+            Some(Obj::Set(x)) => format!("set ({})", count(x.len(), "item", "items")),
             Some(Obj::Dict(x)) => {
                 let tensors = x
                     .iter()
                     .filter(|(_, v)| matches!(p.obj(v), Some(Obj::Tensor(_))))
                     .count();
                 if tensors > 0 {
-                    format!("dict ({} entries, {tensors} tensors)", x.len())
+                    format!(
+                        "dict ({}, {})",
+                        count(x.len(), "entry", "entries"),
+                        count(tensors, "tensor", "tensors")
+                    )
                 } else if depth == 0 && !x.is_empty() && x.len() <= 4 {
                     let inner: Vec<String> = x
                         .iter()
@@ -251,7 +259,7 @@ fn describe_at(p: &Pickle, v: &Value, depth: usize) -> String {
                         .collect();
                     format!("dict {{{}}}", inner.join(", "))
                 } else {
-                    format!("dict ({} entries)", x.len())
+                    format!("dict ({})", count(x.len(), "entry", "entries"))
                 }
             }
             Some(Obj::Global(g)) => format!("global {}", g.full_name()),

@@ -419,10 +419,8 @@ fn find_state_dict(pk: &Pickle, opts: &PthOptions) -> Result<Found> {
     }
     for name in STATE_DICT_ENTRIES {
         if let Some(v) = lookup(name) {
-            if let Some(inner) = pk.dict_items(&v) {
-                if inner.iter().any(|(_, x)| is_tensor(pk, x)) || inner.is_empty() {
-                    return Ok((v, Some(name.to_string()), describe_others(Some(name))));
-                }
+            if pk.dict_items(&v).is_some() {
+                return Ok((v, Some(name.to_string()), describe_others(Some(name))));
             }
             if let Some(Obj::Instance { class, .. }) = pk.obj(&v) {
                 bail!(
