@@ -328,3 +328,29 @@ pub fn fuzz_safetensors(bytes: &[u8]) -> Result<usize> {
     }
     Ok(t.len())
 }
+
+/// Build a minimal torch-style stored zip around a pickle (`archive/data.pkl`) and storage
+/// records (`archive/data/<key>`), for fuzzing and mutation tests: mutations of the pickle
+/// then reach the pickle reader instead of failing the zip CRC.
+pub fn fuzz_wrap_pickle(pkl: &[u8], storages: &[(&str, &[u8])]) -> Vec<u8> {
+    use std::io::Write;
+    let mut buf = std::io::Cursor::new(Vec::new());
+    let mut z = zip::ZipWriter::new(&mut buf);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let mut put = |name: &str, bytes: &[u8]| -> zip::result::ZipResult<()> {
+        z.start_file(name, opts)?;
+        z.write_all(bytes)?;
+        Ok(())
+    };
+    let mut ok = put("archive/data.pkl", pkl).is_ok();
+    for (k, b) in storages {
+        ok &= put(&format!("archive/data/{k}"), b).is_ok();
+    }
+    ok &= put("archive/version", b"3\n").is_ok();
+    ok &= z.finish().is_ok();
+    if !ok {
+        return Vec::new();
+    }
+    buf.into_inner()
+}

@@ -58,6 +58,8 @@ pub struct PthTensor {
 /// An open checkpoint: the state dict's tensor list and lazy access to their data.
 pub struct PthReader {
     name: String,
+    /// File size: no record can be longer, whatever its header claims.
+    file_size: u64,
     zip: zip::ZipArchive<Box<dyn ReadSeek>>,
     prefix: String,
     big_endian: bool,
@@ -163,7 +165,7 @@ impl PthReader {
                  save the model's state_dict() with torch.save instead"
             );
         }
-        let pkl_bytes = read_record(&mut zip, name, &pkl_name, MAX_PICKLE_BYTES)?;
+        let pkl_bytes = read_record(&mut zip, name, &pkl_name, MAX_PICKLE_BYTES.min(size))?;
         let format_version = match names.iter().any(|n| n == &format!("{prefix}version")) {
             true => {
                 let v = read_record(&mut zip, name, &format!("{prefix}version"), 64)?;
@@ -189,6 +191,7 @@ impl PthReader {
             collect_tensors(&pk, &sd).map_err(|e| e.context(format!("{name}: {pkl_name}")))?;
         Ok(PthReader {
             name: name.to_string(),
+            file_size: size,
             zip,
             prefix,
             big_endian,
@@ -244,7 +247,7 @@ impl PthReader {
             );
         }
         // Read the whole record so the zip CRC is verified.
-        let mut bytes = Vec::with_capacity(have.min(1 << 30) as usize);
+        let mut bytes = Vec::with_capacity(have.min(self.file_size) as usize);
         f.read_to_end(&mut bytes).map_err(|e| {
             err!(
                 "{}",
