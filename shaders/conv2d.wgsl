@@ -43,6 +43,18 @@ const KSTEP: u32 = NT / BN;
 var<workgroup> As: array<f32, BK * BM>;
 var<workgroup> Bs: array<f32, BK * BN>;
 
+// Epilogue for one output: + residual, activation, store (skipped past the last pixel).
+fn store(row: u32, p: u32, v0: f32) {
+    if (p >= P.n_pix) {
+        return;
+    }
+    var v = v0;
+    if (P.has_res != 0u) {
+        v += Res[row + p];
+    }
+    Y[row + p] = activate(v, P.act, P.alpha);
+}
+
 @compute @workgroup_size(NT)
 fn main(@builtin(local_invocation_index) lid: u32,
         @builtin(workgroup_id) wid: vec3<u32>,
@@ -65,10 +77,11 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let iy0 = i32(oy * SH) - i32(P.ph);
     let ix0 = i32((p_own - oy * P.wo) * SW) - i32(P.pw);
 
-    var acc: array<f32, RM * RN>;
-    for (var i = 0u; i < RM * RN; i++) {
-        acc[i] = 0.0;
-    }
+//!for i in 0..RM
+//!for j in 0..RN
+    var acc_{i}_{j} = 0.0;
+//!end
+//!end
 
     for (var k0 = 0u; k0 < P.k_total; k0 += BK) {
         // Weights: As[kk][mm] = W[m0 + mm, k0 + kk] (consecutive invocations read along k).
@@ -103,44 +116,34 @@ fn main(@builtin(local_invocation_index) lid: u32,
         }
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk++) {
-            var a: array<f32, RM>;
-            var b: array<f32, RN>;
-            for (var i = 0u; i < RM; i++) {
-                a[i] = As[kk * BM + ty + i * TM];
-            }
-            for (var j = 0u; j < RN; j++) {
-                b[j] = Bs[kk * BN + tx + j * TN];
-            }
-            for (var i = 0u; i < RM; i++) {
-                for (var j = 0u; j < RN; j++) {
-                    acc[i * RN + j] = fma(a[i], b[j], acc[i * RN + j]);
-                }
-            }
+//!for i in 0..RM
+            let a{i} = As[kk * BM + ty + {i}u * TM];
+//!end
+//!for j in 0..RN
+            let b{j} = Bs[kk * BN + tx + {j}u * TN];
+//!end
+//!for i in 0..RM
+//!for j in 0..RN
+            acc_{i}_{j} = fma(a{i}, b{j}, acc_{i}_{j});
+//!end
+//!end
         }
         workgroupBarrier();
     }
 
     let y_base = img * P.cout * P.n_pix;
-    for (var i = 0u; i < RM; i++) {
-        let m = m0 + ty + i * TM;
-        if (m >= P.cout) {
-            continue;
-        }
-        var bias = 0.0;
-        if (P.has_bias != 0u) {
-            bias = Bias[m];
-        }
-        for (var j = 0u; j < RN; j++) {
-            let p = p0 + tx + j * TN;
-            if (p >= P.n_pix) {
-                continue;
+//!for i in 0..RM
+    {
+        let m = m0 + ty + {i}u * TM;
+        if (m < P.cout) {
+            var bias = 0.0;
+            if (P.has_bias != 0u) {
+                bias = Bias[m];
             }
-            let o = y_base + m * P.n_pix + p;
-            var v = acc[i * RN + j] + bias;
-            if (P.has_res != 0u) {
-                v += Res[o];
-            }
-            Y[o] = activate(v, P.act, P.alpha);
+//!for j in 0..RN
+            store(y_base + m * P.n_pix, p0 + tx + {j}u * TN, acc_{i}_{j} + bias);
+//!end
         }
     }
+//!end
 }

@@ -1,7 +1,10 @@
 //! The WGSL sources, embedded at compile time, and a tiny preprocessor:
 //! - `//!include name.wgsl` on its own line inserts another shader file (once per file);
 //! - a *define* `(NAME, value)` replaces the line `const NAME: T = ...;` with the given value,
-//!   so one source gives several tile configurations (workgroup arrays need `const` sizes).
+//!   so one source gives several tile configurations (workgroup arrays need `const` sizes);
+//! - `//!for i in 0..N` ... `//!end` repeats its lines with `{i}` replaced by 0..N-1 (N a
+//!   literal or an integer const): register-blocked inner loops become straight-line code
+//!   with scalar accumulators, which lavapipe (and every driver) keeps in registers.
 //! Errors (naga parse/validation) are mapped back to `shaders/<file>:<line>:<col>`.
 
 use crate::bail;
@@ -18,8 +21,16 @@ macro_rules! shader_table {
 
 shader_table!("common.wgsl", "conv2d.wgsl", "elementwise.wgsl",);
 
+/// The source of a shader: embedded, or read from `$BICMP_SHADER_DIR/<name>` when that
+/// variable is set (kernel development without rebuilding).
 pub fn source(name: &str) -> Option<&'static str> {
-    SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+    let embedded = SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)?;
+    if let Ok(dir) = std::env::var("BICMP_SHADER_DIR") {
+        if let Ok(text) = std::fs::read_to_string(std::path::Path::new(&dir).join(name)) {
+            return Some(Box::leak(text.into_boxed_str()));
+        }
+    }
+    Some(embedded)
 }
 
 /// A preprocessed shader and a map from its lines back to (file, line).
@@ -39,13 +50,10 @@ impl Preprocessed {
 }
 
 pub fn preprocess(name: &str, defines: &[(&str, i64)]) -> Result<Preprocessed> {
-    let mut out = Preprocessed {
-        text: String::new(),
-        lines: Vec::new(),
-    };
+    let mut lines: Vec<(String, (&'static str, usize))> = Vec::new();
     let mut included: Vec<&'static str> = Vec::new();
     let mut used = vec![false; defines.len()];
-    expand(name, defines, &mut used, &mut included, &mut out, 0)?;
+    expand(name, defines, &mut used, &mut included, &mut lines, 0)?;
     for (i, u) in used.iter().enumerate() {
         if !u {
             bail!(
@@ -55,7 +63,132 @@ pub fn preprocess(name: &str, defines: &[(&str, i64)]) -> Result<Preprocessed> {
             );
         }
     }
+    let consts = integer_consts(&lines);
+    let mut out = Preprocessed {
+        text: String::new(),
+        lines: Vec::new(),
+    };
+    unroll(&lines, &consts, &[], &mut out)?;
     Ok(out)
+}
+
+/// Integer `const NAME: u32|i32 = <expr>;` values, where expr is a sum of products of
+/// literals and earlier constants (enough for tile sizes).
+fn integer_consts(lines: &[(String, (&'static str, usize))]) -> Vec<(String, i64)> {
+    let mut known: Vec<(String, i64)> = Vec::new();
+    for (l, _) in lines {
+        let Some(rest) = l.trim_start().strip_prefix("const ") else {
+            continue;
+        };
+        let Some((lhs, rhs)) = rest.split_once('=') else {
+            continue;
+        };
+        let Some((cname, ty)) = lhs.split_once(':') else {
+            continue;
+        };
+        if !matches!(ty.trim(), "u32" | "i32") {
+            continue;
+        }
+        let expr = rhs.trim().trim_end_matches(';');
+        let eval = |e: &str| -> Option<i64> {
+            let mut sum = 0i64;
+            for term in e.split('+') {
+                let mut prod = 1i64;
+                for f in term.split('*') {
+                    let f = f.trim().trim_end_matches('u').trim_end_matches('i');
+                    let v = f
+                        .parse::<i64>()
+                        .ok()
+                        .or_else(|| known.iter().find(|(n, _)| n == f.trim()).map(|(_, v)| *v))?;
+                    prod *= v;
+                }
+                sum += prod;
+            }
+            Some(sum)
+        };
+        if let Some(v) = eval(expr) {
+            known.push((cname.trim().to_string(), v));
+        }
+    }
+    known
+}
+
+/// Expand `//!for VAR in A..B` ... `//!end` blocks, substituting `{VAR}` (A, B: literals or
+/// integer consts). Nested blocks are allowed.
+fn unroll(
+    lines: &[(String, (&'static str, usize))],
+    consts: &[(String, i64)],
+    vars: &[(String, i64)],
+    out: &mut Preprocessed,
+) -> Result<()> {
+    let mut k = 0;
+    while k < lines.len() {
+        let (line, origin) = &lines[k];
+        let t = line.trim_start();
+        if let Some(spec) = t.strip_prefix("//!for ") {
+            let bad = || {
+                crate::err!(
+                    "shaders/{}:{}: expected `//!for VAR in A..B`",
+                    origin.0,
+                    origin.1
+                )
+            };
+            let (var, range) = spec.split_once(" in ").ok_or_else(bad)?;
+            let (a, b) = range.trim().split_once("..").ok_or_else(bad)?;
+            let val = |x: &str| -> Result<i64> {
+                let x = x.trim();
+                x.parse::<i64>()
+                    .ok()
+                    .or_else(|| consts.iter().find(|(n, _)| n == x).map(|(_, v)| *v))
+                    .ok_or_else(|| {
+                        crate::err!(
+                            "shaders/{}:{}: unknown loop bound '{x}'",
+                            origin.0,
+                            origin.1
+                        )
+                    })
+            };
+            let (a, b) = (val(a)?, val(b)?);
+            // Find the matching //!end.
+            let mut depth = 1;
+            let mut e = k + 1;
+            while e < lines.len() {
+                let te = lines[e].0.trim_start();
+                if te.starts_with("//!for ") {
+                    depth += 1;
+                } else if te.starts_with("//!end") {
+                    depth -= 1;
+                    if depth == 0 {
+                        break;
+                    }
+                }
+                e += 1;
+            }
+            if e >= lines.len() {
+                bail!(
+                    "shaders/{}:{}: `//!for` without `//!end`",
+                    origin.0,
+                    origin.1
+                );
+            }
+            for v in a..b {
+                let mut vs = vars.to_vec();
+                vs.push((var.trim().to_string(), v));
+                unroll(&lines[k + 1..e], consts, &vs, out)?;
+            }
+            k = e + 1;
+            continue;
+        }
+        let mut text = line.clone();
+        for (n, v) in vars {
+            text = text.replace(&format!("{{{n}}}"), &v.to_string());
+        }
+        out.text.push_str(&text);
+        out.text.push('\n');
+        out.lines.push(*origin);
+        k += 1;
+    }
+    Ok(())
 }
 
 fn expand(
@@ -63,15 +196,16 @@ fn expand(
     defines: &[(&str, i64)],
     used: &mut [bool],
     included: &mut Vec<&'static str>,
-    out: &mut Preprocessed,
+    out: &mut Vec<(String, (&'static str, usize))>,
     depth: usize,
 ) -> Result<()> {
     if depth > 8 {
         bail!("shader {name}: include nesting too deep");
     }
-    let Some(&(fname, src)) = SHADERS.iter().find(|(n, _)| *n == name) else {
+    let Some(&(fname, _)) = SHADERS.iter().find(|(n, _)| *n == name) else {
         bail!("unknown shader '{name}' (not in src/gpu/shaders.rs)");
     };
+    let src = source(fname).unwrap_or("");
     if included.contains(&fname) {
         return Ok(());
     }
@@ -82,7 +216,7 @@ fn expand(
             expand(inc.trim(), defines, used, included, out, depth + 1)?;
             continue;
         }
-        let mut emitted = false;
+        let mut text = line.to_string();
         if let Some(rest) = t.strip_prefix("const ") {
             if let Some((lhs, _)) = rest.split_once('=') {
                 if let Some((cname, ty)) = lhs.split_once(':') {
@@ -99,19 +233,13 @@ fn expand(
                                 i + 1
                             ),
                         };
-                        out.text
-                            .push_str(&format!("const {cname}: {ty} = {lit};\n"));
+                        text = format!("const {cname}: {ty} = {lit};");
                         used[k] = true;
-                        emitted = true;
                     }
                 }
             }
         }
-        if !emitted {
-            out.text.push_str(line);
-            out.text.push('\n');
-        }
-        out.lines.push((fname, i + 1));
+        out.push((text, (fname, i + 1)));
     }
     Ok(())
 }

@@ -184,7 +184,7 @@ impl Op for Conv2d {
         let g = self
             .geo(&io.inputs[0].shape, &io.inputs[1].shape)
             .map_err(crate::Error)?;
-        let (tm, tn, rm, rn) = tile_config(g.cout);
+        let (tm, tn, rm, rn, bk) = tile_config(g.cout);
         let (bm, bn) = (tm * rm, tn * rn);
         let n_pix = g.ho * g.wo;
         let tiles_n = n_pix.div_ceil(bn);
@@ -197,7 +197,8 @@ impl Op for Conv2d {
             .define("TM", tm as i64)
             .define("TN", tn as i64)
             .define("RM", rm as i64)
-            .define("RN", rn as i64);
+            .define("RN", rn as i64)
+            .define("BK", bk as i64);
         let p = Params::new()
             .u(g.cin)
             .u(g.h)
@@ -242,14 +243,21 @@ impl Op for Conv2d {
     }
 }
 
-/// (threads along Cout, threads along pixels, rows per thread, columns per thread).
-fn tile_config(cout: usize) -> (usize, usize, usize, usize) {
+/// (threads along Cout, threads along pixels, rows per thread, columns per thread, K step).
+/// `BICMP_CONV_TILE=tm,tn,rm,rn,bk` overrides it (for tuning experiments).
+fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
+    if let Ok(s) = std::env::var("BICMP_CONV_TILE") {
+        let v: Vec<usize> = s.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+        if v.len() == 5 {
+            return (v[0], v[1], v[2], v[3], v[4]);
+        }
+    }
     if cout <= 32 {
-        (4, 64, 8, 4)
+        (4, 64, 8, 4, 8)
     } else if cout <= 64 {
-        (8, 32, 8, 4)
+        (8, 32, 8, 4, 8)
     } else {
-        (16, 16, 8, 8)
+        (16, 16, 8, 8, 8)
     }
 }
 
