@@ -261,8 +261,13 @@ fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
     }
 }
 
-/// Most f32 values an im2col band may hold (64 MiB).
-const COL_BUDGET: usize = 16 << 20;
+/// Floats of an im2col band (1 MiB: stays in a core's cache while gemm consumes it).
+const BAND_FLOATS: usize = 256 << 10;
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
 
 fn conv2d_cpu(c: &Conv2d, g: &Geo, x: &[f32], w: &[f32], y: &mut [f32]) {
     let k = g.cin * g.kh * g.kw;
@@ -275,16 +280,48 @@ fn conv2d_cpu(c: &Conv2d, g: &Geo, x: &[f32], w: &[f32], y: &mut [f32]) {
             gemm_into(yb, p, 0, g.cout, p, k, w, xb, p);
             continue;
         }
-        let rows = (COL_BUDGET / (k * g.wo).max(1)).clamp(1, g.ho);
-        let mut col = vec![0f32; k * rows * g.wo];
-        let mut r0 = 0;
-        while r0 < g.ho {
-            let r1 = (r0 + rows).min(g.ho);
-            let cols = (r1 - r0) * g.wo;
-            im2col(c, g, xb, r0, r1, &mut col[..k * cols]);
-            gemm_into(yb, p, r0 * g.wo, g.cout, cols, k, w, &col[..k * cols], cols);
-            r0 = r1;
-        }
+        // Bands of output rows, in parallel: each thread builds a cache-sized column matrix
+        // and multiplies it with a single-threaded gemm into its own output columns.
+        let band_rows = (BAND_FLOATS / (k * g.wo).max(1)).clamp(1, g.ho);
+        let n_bands = g.ho.div_ceil(band_rows);
+        let yp = SendPtr(yb.as_mut_ptr());
+        let ylen = yb.len();
+        (0..n_bands).into_par_iter().for_each_init(
+            || vec![0f32; k * band_rows * g.wo],
+            |col, bi| {
+                let r0 = bi * band_rows;
+                let r1 = (r0 + band_rows).min(g.ho);
+                let cols = (r1 - r0) * g.wo;
+                im2col(c, g, xb, r0, r1, &mut col[..k * cols]);
+                assert!(g.cout == 0 || (g.cout - 1) * p + r0 * g.wo + cols <= ylen);
+                // SAFETY: bands write disjoint column ranges [r0*wo, r1*wo) of every output
+                // row; the assert above bounds the last element written.
+                unsafe {
+                    let yp = yp;
+                    gemm::gemm(
+                        g.cout,
+                        cols,
+                        k,
+                        yp.0.add(r0 * g.wo),
+                        1,
+                        p as isize,
+                        false,
+                        w.as_ptr(),
+                        1,
+                        k as isize,
+                        col.as_ptr(),
+                        1,
+                        cols as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            },
+        );
     }
 }
 
@@ -293,7 +330,7 @@ fn im2col(c: &Conv2d, g: &Geo, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]
     let cols = (r1 - r0) * g.wo;
     let (sh, sw) = c.stride;
     let (ph, pw) = (c.pad.0 as isize, c.pad.1 as isize);
-    col.par_chunks_mut(cols).enumerate().for_each(|(kk, row)| {
+    for (kk, row) in col.chunks_mut(cols).enumerate() {
         let ci = kk / (g.kh * g.kw);
         let u = (kk / g.kw) % g.kh;
         let v = kk % g.kw;
@@ -306,16 +343,28 @@ fn im2col(c: &Conv2d, g: &Geo, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]
                 continue;
             }
             let src = &plane[iy as usize * g.w..(iy as usize + 1) * g.w];
-            for (ox, o) in out.iter_mut().enumerate() {
-                let ix = (ox * sw) as isize + v as isize - pw;
-                *o = if ix >= 0 && ix < g.w as isize {
-                    src[ix as usize]
-                } else {
-                    0.0
-                };
+            if sw == 1 {
+                // Contiguous run of valid columns, zeros at the padded ends.
+                let lo = (pw - v as isize).clamp(0, g.wo as isize) as usize;
+                let hi = ((g.w as isize + pw - v as isize).clamp(0, g.wo as isize)) as usize;
+                out[..lo].fill(0.0);
+                if hi > lo {
+                    let s0 = (lo as isize + v as isize - pw) as usize;
+                    out[lo..hi].copy_from_slice(&src[s0..s0 + (hi - lo)]);
+                }
+                out[hi.max(lo)..].fill(0.0);
+            } else {
+                for (ox, o) in out.iter_mut().enumerate() {
+                    let ix = (ox * sw) as isize + v as isize - pw;
+                    *o = if ix >= 0 && ix < g.w as isize {
+                        src[ix as usize]
+                    } else {
+                        0.0
+                    };
+                }
             }
         }
-    });
+    }
 }
 
 /// dst[m, col0 + j] = sum_k a[m, k] * b[k, j] for j < n; `dst` has row stride `dst_rs`,
