@@ -5,8 +5,13 @@
 //! memory plan, CPU and GPU executors), `ops` (one file per op: shape rule, CPU reference,
 //! WGSL dispatch), `model` (the network from named weights), `weights`, `events`, `io`, `eval`.
 
+pub mod bench;
 pub mod error;
+pub mod eval;
+pub mod gpu;
+pub mod graph;
 pub mod io;
+pub mod ops;
 pub mod tensor;
 pub mod weights;
 
