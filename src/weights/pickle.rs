@@ -162,12 +162,12 @@ pub enum Obj {
     /// Items in insertion order; duplicate keys are kept (the reader resolves them).
     Dict(Vec<(Value, Value)>),
     Set(Vec<Value>),
-    Global(Global),
-    Storage(StorageRef),
-    Tensor(TensorRef),
+    Global(Box<Global>),
+    Storage(Box<StorageRef>),
+    Tensor(Box<TensorRef>),
     /// The inert result of calling / instantiating a global that is not understood.
     Instance {
-        class: Global,
+        class: Box<Global>,
         offset: usize,
     },
     /// An allow-listed call whose arguments did not make sense; the reason is reported if
@@ -354,9 +354,23 @@ struct Vm<'a> {
     memo: HashMap<u64, Value>,
     objs: Vec<Obj>,
     protocol: u8,
+    /// Elements the VM may still copy: bounds the work and memory of pickles that reuse one
+    /// large memoized container many times (each reuse would otherwise copy it).
+    budget: std::cell::Cell<u64>,
 }
 
+/// Copying allowance per input byte (plus a constant): torch's pickles copy about 0.2
+/// elements per byte; a hostile one reusing a big memoized tuple hits the limit instead of
+/// growing quadratically.
+const COPY_BUDGET_PER_BYTE: u64 = 4;
+
 impl<'a> Vm<'a> {
+    fn charge(&self, n: usize) {
+        self.budget.set(self.budget.get().saturating_sub(n as u64));
+    }
+    fn exhausted(&self) -> bool {
+        self.budget.get() == 0
+    }
     fn take(&mut self, n: usize) -> Result<&'a [u8]> {
         let end = self
             .pos
@@ -470,18 +484,18 @@ impl<'a> Vm<'a> {
 
     fn global(&mut self, module: &str, name: &str, offset: usize) -> Value {
         let known = known_global(module, name);
-        self.push_obj(Obj::Global(Global {
+        self.push_obj(Obj::Global(Box::new(Global {
             module: Rc::from(module),
             name: Rc::from(name),
             offset,
             known,
-        }))
+        })))
     }
 
     fn as_global(&self, v: &Value) -> Option<Global> {
         match v {
             Value::Obj(i) => match self.objs.get(*i) {
-                Some(Obj::Global(g)) => Some(g.clone()),
+                Some(Obj::Global(g)) => Some((**g).clone()),
                 _ => None,
             },
             _ => None,
@@ -491,7 +505,10 @@ impl<'a> Vm<'a> {
     fn tuple_items(&self, v: &Value) -> Option<Vec<Value>> {
         match v {
             Value::Obj(i) => match self.objs.get(*i) {
-                Some(Obj::Tuple(x)) | Some(Obj::List(x)) => Some(x.clone()),
+                Some(Obj::Tuple(x)) | Some(Obj::List(x)) => {
+                    self.charge(x.len());
+                    Some(x.clone())
+                }
                 _ => None,
             },
             _ => None,
@@ -547,13 +564,13 @@ impl<'a> Vm<'a> {
             _ => bail!("storage size in a persistent id is not a non-negative integer"),
         };
         Ok(match dtype {
-            Ok(dtype) => self.push_obj(Obj::Storage(StorageRef {
+            Ok(dtype) => self.push_obj(Obj::Storage(Box::new(StorageRef {
                 dtype,
                 key,
                 numel,
                 location,
                 offset,
-            })),
+            }))),
             Err(reason) => self.push_obj(Obj::Invalid {
                 reason: format!("storage '{key}': {reason}"),
                 offset,
@@ -569,7 +586,7 @@ impl<'a> Vm<'a> {
     ) -> std::result::Result<Obj, String> {
         let storage = match args.first() {
             Some(Value::Obj(i)) => match self.objs.get(*i) {
-                Some(Obj::Storage(s)) => s.clone(),
+                Some(Obj::Storage(s)) => (**s).clone(),
                 Some(Obj::Invalid { reason, .. }) => return Err(reason.clone()),
                 _ => return Err("first argument is not a storage".into()),
             },
@@ -623,14 +640,14 @@ impl<'a> Vm<'a> {
         } else {
             storage
         };
-        Ok(Obj::Tensor(TensorRef {
+        Ok(Obj::Tensor(Box::new(TensorRef {
             storage,
             dtype,
             storage_offset,
             size,
             stride,
             offset,
-        }))
+        })))
     }
 
     /// REDUCE / NEWOBJ: never calls anything; understood globals build data, others an
@@ -678,7 +695,10 @@ impl<'a> Vm<'a> {
                             Value::Obj(i) => *i,
                             _ => usize::MAX,
                         }) {
-                            Some(Obj::Dict(d)) => items = d.clone(),
+                            Some(Obj::Dict(d)) => {
+                                self.charge(d.len());
+                                items = d.clone()
+                            }
                             _ => bail!("OrderedDict argument is not a list of pairs"),
                         },
                     }
@@ -718,7 +738,10 @@ impl<'a> Vm<'a> {
                 Some(items) => self.push_obj(Obj::Tuple(items)),
                 None => invalid(self, "argument is not a tuple".into()),
             },
-            _ => self.push_obj(Obj::Instance { class: g, offset }),
+            _ => self.push_obj(Obj::Instance {
+                class: Box::new(g),
+                offset,
+            }),
         };
         Ok(v)
     }
@@ -1070,6 +1093,9 @@ impl<'a> Vm<'a> {
 
 /// Run a pickle. Errors name the byte offset and opcode involved.
 pub fn parse(data: &[u8]) -> Result<Pickle> {
+    let budget = (data.len() as u64)
+        .saturating_mul(COPY_BUDGET_PER_BYTE)
+        .saturating_add(1 << 20);
     let mut vm = Vm {
         data,
         pos: 0,
@@ -1078,6 +1104,7 @@ pub fn parse(data: &[u8]) -> Result<Pickle> {
         memo: HashMap::new(),
         objs: Vec::new(),
         protocol: 0,
+        budget: std::cell::Cell::new(budget),
     };
     loop {
         let at = vm.pos;
@@ -1094,6 +1121,11 @@ pub fn parse(data: &[u8]) -> Result<Pickle> {
                     protocol: vm.protocol,
                 })
             }
+            Ok(None) if vm.exhausted() => bail!(
+                "pickle byte {at} ({}): the pickle copies far more data than its size explains \
+                 (a memoized container reused over and over): corrupt or hostile",
+                op_name(op)
+            ),
             Ok(None) => {}
             Err(e) => bail!("pickle byte {at} ({}): {e}", op_name(op)),
         }
@@ -1197,6 +1229,26 @@ mod tests {
             assert!(e.contains(want), "{bytes:?}: {e}");
             assert!(e.starts_with("pickle byte"), "{e}");
         }
+    }
+
+    #[test]
+    fn reusing_a_big_memoized_tuple_hits_the_copy_budget() {
+        // t = (0,)*50000 memoized, then OrderedDict-style calls on it 100000 times: without a
+        // budget this copies 5e9 elements.
+        let mut p = vec![0x80, 2, b'('];
+        for _ in 0..50_000 {
+            p.extend([b'K', 0]);
+        }
+        p.extend([b't', b'q', 0]);
+        for _ in 0..100_000 {
+            p.extend(b"ctorch\nSize\nh\x00\x85R0");
+        }
+        p.push(b'N');
+        p.push(b'.');
+        let t = std::time::Instant::now();
+        let e = parse(&p).unwrap_err().to_string();
+        assert!(e.contains("copies far more data"), "{e}");
+        assert!(t.elapsed().as_secs() < 20);
     }
 
     #[test]

@@ -22,7 +22,7 @@ use std::path::Path;
 
 /// The largest `data.pkl` accepted. A state dict with optimizer state is a few MB; the
 /// reader's memory is a small multiple of this.
-pub const MAX_PICKLE_BYTES: u64 = 64 << 20;
+pub const MAX_PICKLE_BYTES: u64 = 32 << 20;
 
 /// Top-level entries that hold the state dict, in the order they are tried.
 pub const STATE_DICT_ENTRIES: [&str; 5] =
