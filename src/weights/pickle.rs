@@ -1178,6 +1178,59 @@ mod tests {
         }
     }
 
+    fn unhex(h: &str) -> Vec<u8> {
+        (0..h.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&h[i..i + 2], 16).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn python_protocols_3_4_5() {
+        // pickle.dumps({'a': [1, -2, 3.5, True, None, 'é', b'xy', (1, 2), 2**70, -300000, {5, 6}],
+        //               'b': OrderedDict([('k', 1)])}, protocol=p) from CPython 3
+        let p3 = "80037d71002858010000006171015d7102284b014afeffffff47400c000000000000884e5802000000c3a971034302787971044b014b028671058a090000000000000000404a206cfbff636275696c74696e730a7365740a71065d7107284b054b066585710852710965580100000062710a63636f6c6c656374696f6e730a4f726465726564446963740a710b2952710c58010000006b710d4b0173752e";
+        let p4 = "80049573000000000000007d94288c0161945d94284b014afeffffff47400c000000000000884e8c02c3a99443027879944b014b0286948a090000000000000000404a206cfbff8f94284b054b0690658c0162948c0b636f6c6c656374696f6e73948c0b4f726465726564446963749493942952948c016b944b0173752e";
+        let p5 = p4.replacen("8004", "8005", 1);
+        for (proto, hex) in [(3u8, p3.to_string()), (4, p4.to_string()), (5, p5)] {
+            let pk = parse(&unhex(&hex)).unwrap();
+            assert_eq!(pk.protocol, proto);
+            let items = pk.dict_items(&pk.root).unwrap();
+            assert_eq!(items.len(), 2);
+            let Some(Obj::List(a)) = pk.obj(&items[0].1) else {
+                panic!("{proto}")
+            };
+            assert_eq!(a.len(), 11);
+            assert_eq!(
+                &a[..5],
+                &[
+                    Value::Int(1),
+                    Value::Int(-2),
+                    Value::Float(3.5),
+                    Value::Bool(true),
+                    Value::None
+                ]
+            );
+            assert_eq!(a[5], Value::Str(Rc::from("é")));
+            assert_eq!(a[6], Value::Bytes(Rc::from(&b"xy"[..])));
+            assert_eq!(
+                pk.obj(&a[7]),
+                Some(&Obj::Tuple(vec![Value::Int(1), Value::Int(2)]))
+            );
+            assert!(matches!(a[8], Value::BigInt(_)));
+            assert_eq!(a[9], Value::Int(-300000));
+            match pk.obj(&a[10]) {
+                Some(Obj::Set(s)) => assert_eq!(s, &vec![Value::Int(5), Value::Int(6)]),
+                Some(Obj::Instance { class, .. }) => assert_eq!(class.full_name(), "builtins.set"),
+                o => panic!("{o:?}"),
+            }
+            assert_eq!(
+                pk.obj(&items[1].1),
+                Some(&Obj::Dict(vec![(Value::Str(Rc::from("k")), Value::Int(1))]))
+            );
+        }
+    }
+
     #[test]
     fn long_encodings() {
         assert_eq!(Vm::long(&[]), Value::Int(0));
