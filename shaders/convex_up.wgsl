@@ -52,10 +52,11 @@ fn convex_up(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) w
         let yy = i32(y + ky) - 1;
         for (var kx = 0u; kx < 3u; kx++) {
             let xx = i32(x + kx) - 1;
-            var v = 0.0;
-            if (yy >= 0 && yy < i32(P.h) && xx >= 0 && xx < i32(P.w)) {
-                v = rf * Disp[n * hw + u32(yy) * P.w + u32(xx)];
-            }
+            // Branch-free: clamped load, zero padding by select.
+            let inside = yy >= 0 && yy < i32(P.h) && xx >= 0 && xx < i32(P.w);
+            let cy = u32(clamp(yy, 0, i32(P.h) - 1));
+            let cx = u32(clamp(xx, 0, i32(P.w) - 1));
+            let v = select(0.0, rf * Disp[n * hw + cy * P.w + cx], inside);
             acc += (l[3u * ky + kx] / sum) * v;
         }
     }

@@ -25,8 +25,8 @@
 //! `[1, 1, 0.5, 0.5]` (288 channels); stage 2 = `[L0(G), L1(G), L2(G)]` with scales
 //! `[1, 0.5, 0.25]` (216 channels).
 //!
-//! GPU: `shaders/lookup.wgsl`: pooling is one permute dispatch plus one halving dispatch per
-//! further level; the lookup is one dispatch per volume, one invocation per (g, pixel), pixels
+//! GPU: `shaders/lookup.wgsl`: pooling is one permute dispatch (4x4 tiles through vec4 loads
+//! and stores when H·W and D are multiples of 4) plus one halving dispatch per further level; the lookup is one dispatch per volume, one invocation per (g, pixel), pixels
 //! fastest (coalesced stores into the NCHW output).
 
 use super::want_rank;
@@ -135,21 +135,38 @@ impl Op for DispPyramid {
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let s = &io.inputs[0].shape;
         let (g, d, hw) = (s[1], s[2], s[3] * s[4]);
-        let p = Params::new().u(g).u(d).u(hw);
-        enc.dispatch(
-            &Kernel::new("lookup.wgsl", "pyr_permute"),
-            p.words(),
-            &[io.inputs[0].buf, io.outputs[0].buf],
-            [wg_count(enc, hw, 256)?, (g * d) as u32, s[0] as u32],
-        )?;
+        let bufs = [io.inputs[0].buf, io.outputs[0].buf];
+        if hw % 4 == 0 && d % 4 == 0 {
+            let p = Params::new().u(g).u(d / 4).u(hw / 4);
+            let wg = [wg_count(enc, hw / 4, 64)?, (g * d / 4) as u32, s[0] as u32];
+            enc.dispatch(
+                &Kernel::new("lookup.wgsl", "pyr_permute4"),
+                p.words(),
+                &bufs,
+                wg,
+            )?;
+        } else {
+            let p = Params::new().u(g).u(d).u(hw);
+            let wg = [wg_count(enc, hw, 256)?, (g * d) as u32, s[0] as u32];
+            enc.dispatch(
+                &Kernel::new("lookup.wgsl", "pyr_permute"),
+                p.words(),
+                &bufs,
+                wg,
+            )?;
+        }
         for l in 1..self.levels {
             let n_out = io.outputs[l].numel();
-            let p = Params::new().u(n_out);
+            let (entry, n) = if n_out % 4 == 0 {
+                ("pyr_halve4", n_out / 4)
+            } else {
+                ("pyr_halve", n_out)
+            };
             enc.dispatch(
-                &Kernel::new("lookup.wgsl", "pyr_halve"),
-                p.words(),
+                &Kernel::new("lookup.wgsl", entry),
+                Params::new().u(n).words(),
                 &[io.outputs[l - 1].buf, io.outputs[l].buf],
-                grid(n_out.div_ceil(256) as u64)?,
+                grid(n.div_ceil(256) as u64)?,
             )?;
         }
         Ok(())
@@ -184,7 +201,16 @@ pub fn sample_1d(v: &[f32], x: f32) -> f32 {
     let dm1 = (v.len() - 1) as f32;
     let xn = 2.0 * x / dm1 - 1.0;
     let ix = (xn + 1.0) / 2.0 * dm1;
-    let i0 = ix.floor();
+    if ix <= -1.0 || ix >= dm1 + 1.0 {
+        // Both taps outside [0, D-1]: fma(0, w, 0 * e) = +0.
+        return 0.0;
+    }
+    if ix.is_nan() {
+        return f32::NAN;
+    }
+    // floor(ix) for ix in (-1, D) without a libm call (x86-64's baseline has no roundss).
+    let t = ix as i32 as f32;
+    let i0 = if t > ix { t - 1.0 } else { t };
     let w = ix - i0;
     let e = 1.0 - w;
     let at = |i: f32| {
@@ -197,33 +223,7 @@ pub fn sample_1d(v: &[f32], x: f32) -> f32 {
     // The official binary's grid_sample (AVX2 build, GCC contracting `a*b + c`) computes
     // `fma(v1, w, v0*e)`; with it case 2's lookups match bit for bit (separate roundings are
     // off by up to 3e-8 on 2791 of 51840 values).
-    fma_f32(at(i0 + 1.0), w, at(i0) * e)
-}
-
-/// `a·b + c` with one rounding, like `f32::mul_add`, but without a libm call on targets
-/// without hardware FMA (there `mul_add` costs tens of ns). The product is exact in f64; the
-/// f64 sum is rounded to odd (its exact error from TwoSum decides the last bit), which makes the
-/// final rounding to f32 correct (53 >= 24 + 2 bits).
-#[inline]
-pub fn fma_f32(a: f32, b: f32, c: f32) -> f32 {
-    let p = a as f64 * b as f64;
-    let cd = c as f64;
-    let s = p + cd;
-    if !s.is_finite() {
-        return s as f32;
-    }
-    let bv = s - p;
-    let err = (p - (s - bv)) + (cd - bv);
-    let mut bits = s.to_bits();
-    if err != 0.0 && bits & 1 == 0 {
-        // Round to odd: move |s| one ulp towards the exact value.
-        if (err > 0.0) == (s > 0.0) {
-            bits += 1;
-        } else {
-            bits -= 1;
-        }
-    }
-    f64::from_bits(bits) as f32
+    at(i0 + 1.0).mul_add(w, at(i0) * e)
 }
 
 impl Op for Lookup {
@@ -506,26 +506,41 @@ mod tests {
         }
     }
 
-    #[test]
-    fn fma_f32_is_correctly_rounded() {
-        let mut rng = Rng::new(17);
-        let mut n_diff_unfused = 0;
-        for i in 0..200_000 {
-            // Mixed magnitudes, and c close to -a*b (cancellation) in a third of the cases.
-            let a = rng.sym(4.0) * 2f32.powi(rng.below(20) as i32 - 10);
-            let b = rng.sym(4.0);
-            let c = if i % 3 == 0 {
-                -(a * b) * (1.0 + rng.sym(1e-6))
+    /// `sample_1d` with `f32::floor`, no shortcuts.
+    fn sample_plain(v: &[f32], x: f32) -> f32 {
+        let dm1 = (v.len() - 1) as f32;
+        let xn = 2.0 * x / dm1 - 1.0;
+        let ix = (xn + 1.0) / 2.0 * dm1;
+        let i0 = ix.floor();
+        let (w, e) = (ix - i0, 1.0 - (ix - i0));
+        let at = |i: f32| {
+            if i >= 0.0 && i <= dm1 {
+                v[i as usize]
             } else {
-                rng.sym(8.0)
-            };
-            let want = a.mul_add(b, c);
-            assert_eq!(fma_f32(a, b, c).to_bits(), want.to_bits(), "{a} {b} {c}");
-            n_diff_unfused += (a * b + c != want) as usize;
+                0.0
+            }
+        };
+        at(i0 + 1.0).mul_add(w, at(i0) * e)
+    }
+
+    #[test]
+    fn sample_1d_shortcuts_are_exact() {
+        let mut rng = Rng::new(23);
+        for d in [2usize, 8, 16, 31, 32] {
+            let row: Vec<f32> = (0..d).map(|_| rng.sym(1.0)).collect();
+            for i in 0..20_000 {
+                // Around every bin edge, far outside, and at exact integers and half-integers.
+                let x = match i % 4 {
+                    0 => rng.sym(d as f32 + 3.0) + d as f32 / 2.0,
+                    1 => rng.sym(1e6),
+                    2 => (rng.below(d + 6) as f32) - 3.0,
+                    _ => (rng.below(2 * d + 8) as f32) * 0.5 - 2.0,
+                };
+                let (a, b) = (sample_1d(&row, x), sample_plain(&row, x));
+                assert_eq!(a.to_bits(), b.to_bits(), "D {d} x {x}: {a} vs {b}");
+            }
         }
-        // The test would be vacuous if fused and unfused results never differed.
-        assert!(n_diff_unfused > 1000, "{n_diff_unfused}");
-        assert!(fma_f32(f32::MAX, 2.0, 0.0).is_infinite());
+        assert!(sample_1d(&[1.0, 2.0], f32::NAN).is_nan());
     }
 
     #[test]
@@ -550,10 +565,15 @@ mod tests {
     #[test]
     fn pyramid_gpu_matches_cpu() {
         // Exact op (copies and one f32 add + halving per element): tol 0.
+        // Scalar kernels (H*W or D not multiples of 4), 4x4-tile / vec4 kernels, and mixed
+        // (4x4 permute, scalar last halving).
         for &(n, g, d, h, w, l) in &[
             (1, 8, 16, 7, 13, 2),
             (2, 3, 32, 5, 11, 3),
             (1, 2, 6, 3, 3, 1),
+            (1, 8, 16, 6, 10, 2),
+            (2, 3, 32, 4, 5, 3),
+            (1, 1, 8, 2, 2, 3),
         ] {
             check_op(
                 Case::new(DispPyramid::new(l)).input(&[n, g, d, h, w], 1.0),
