@@ -4,7 +4,11 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "bicmp", version, about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU")]
+#[command(
+    name = "bicmp",
+    version,
+    about = "Bi-CMPStereo event-frame stereo on any GPU (WGSL) or the CPU"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -14,6 +18,9 @@ struct Cli {
 enum Cmd {
     /// Placeholder until the engine lands.
     Version,
+    /// Event files: info, convert, represent.
+    #[command(subcommand)]
+    Events(bicmp::events::cli::EventsCmd),
 }
 
 fn run(cli: Cli) -> bicmp::Result<()> {
@@ -22,6 +29,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
             println!("bicmp {}", env!("CARGO_PKG_VERSION"));
             Ok(())
         }
+        Cmd::Events(c) => bicmp::events::cli::run(c),
     }
 }
 

@@ -24,23 +24,41 @@ pub fn shape_str(shape: &[usize]) -> String {
 
 impl Tensor {
     pub fn zeros(shape: &[usize]) -> Tensor {
-        Tensor { shape: shape.to_vec(), data: vec![0.0; numel(shape)] }
+        Tensor {
+            shape: shape.to_vec(),
+            data: vec![0.0; numel(shape)],
+        }
     }
     pub fn full(shape: &[usize], v: f32) -> Tensor {
-        Tensor { shape: shape.to_vec(), data: vec![v; numel(shape)] }
+        Tensor {
+            shape: shape.to_vec(),
+            data: vec![v; numel(shape)],
+        }
     }
     pub fn new(shape: &[usize], data: Vec<f32>) -> Result<Tensor> {
         if numel(shape) != data.len() {
-            bail!("tensor of shape {} needs {} values, got {}", shape_str(shape), numel(shape), data.len());
+            bail!(
+                "tensor of shape {} needs {} values, got {}",
+                shape_str(shape),
+                numel(shape),
+                data.len()
+            );
         }
-        Ok(Tensor { shape: shape.to_vec(), data })
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            data,
+        })
     }
     pub fn numel(&self) -> usize {
         self.data.len()
     }
     pub fn reshape(mut self, shape: &[usize]) -> Result<Tensor> {
         if numel(shape) != self.data.len() {
-            bail!("cannot reshape {} to {}", shape_str(&self.shape), shape_str(shape));
+            bail!(
+                "cannot reshape {} to {}",
+                shape_str(&self.shape),
+                shape_str(shape)
+            );
         }
         self.shape = shape.to_vec();
         Ok(self)
@@ -86,8 +104,17 @@ pub fn diff(got: &[f32], want: &[f32]) -> Diff {
         max_abs = max_abs.max(d.abs());
         max_ref = max_ref.max((w as f64).abs());
     }
-    let rel_l2 = if den > 0.0 { (num / den).sqrt() } else { num.sqrt() };
-    Diff { max_abs, rel_l2, max_abs_ref: max_ref, non_finite: nf }
+    let rel_l2 = if den > 0.0 {
+        (num / den).sqrt()
+    } else {
+        num.sqrt()
+    };
+    Diff {
+        max_abs,
+        rel_l2,
+        max_abs_ref: max_ref,
+        non_finite: nf,
+    }
 }
 
 // ------------------------------------------------------------------------------------------
@@ -187,13 +214,25 @@ pub struct RawTensor {
 
 impl RawTensor {
     pub fn from_f32(t: &Tensor) -> RawTensor {
-        RawTensor { dtype: DType::F32, shape: t.shape.clone(), bytes: bytemuck::cast_slice(&t.data).to_vec() }
+        RawTensor {
+            dtype: DType::F32,
+            shape: t.shape.clone(),
+            bytes: bytemuck::cast_slice(&t.data).to_vec(),
+        }
     }
     pub fn from_i64(shape: &[usize], v: &[i64]) -> RawTensor {
-        RawTensor { dtype: DType::I64, shape: shape.to_vec(), bytes: v.iter().flat_map(|x| x.to_le_bytes()).collect() }
+        RawTensor {
+            dtype: DType::I64,
+            shape: shape.to_vec(),
+            bytes: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
     }
     pub fn from_u8(shape: &[usize], v: &[u8]) -> RawTensor {
-        RawTensor { dtype: DType::U8, shape: shape.to_vec(), bytes: v.to_vec() }
+        RawTensor {
+            dtype: DType::U8,
+            shape: shape.to_vec(),
+            bytes: v.to_vec(),
+        }
     }
     pub fn numel(&self) -> usize {
         numel(&self.shape)
@@ -202,30 +241,64 @@ impl RawTensor {
     pub fn to_f32(&self) -> Tensor {
         let b = &self.bytes;
         let data: Vec<f32> = match self.dtype {
-            DType::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
-            DType::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
-            DType::F16 => {
-                b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
-            }
-            DType::BF16 => {
-                b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()
-            }
+            DType::F32 => b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            DType::F64 => b
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
+                .collect(),
+            DType::F16 => b
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            DType::BF16 => b
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
             _ => self.to_f64().into_iter().map(|v| v as f32).collect(),
         };
-        Tensor { shape: self.shape.clone(), data }
+        Tensor {
+            shape: self.shape.clone(),
+            data,
+        }
     }
     /// Convert any dtype to f64 values.
     pub fn to_f64(&self) -> Vec<f64> {
         let b = &self.bytes;
         match self.dtype {
-            DType::F64 => b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
-            DType::F32 | DType::F16 | DType::BF16 => self.to_f32().data.into_iter().map(|v| v as f64).collect(),
-            DType::I64 => b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
-            DType::U64 => b.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
-            DType::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
-            DType::U32 => b.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
-            DType::I16 => b.chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]]) as f64).collect(),
-            DType::U16 => b.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f64).collect(),
+            DType::F64 => b
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            DType::F32 | DType::F16 | DType::BF16 => {
+                self.to_f32().data.into_iter().map(|v| v as f64).collect()
+            }
+            DType::I64 => b
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            DType::U64 => b
+                .chunks_exact(8)
+                .map(|c| u64::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            DType::I32 => b
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            DType::U32 => b
+                .chunks_exact(4)
+                .map(|c| u32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            DType::I16 => b
+                .chunks_exact(2)
+                .map(|c| i16::from_le_bytes([c[0], c[1]]) as f64)
+                .collect(),
+            DType::U16 => b
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]) as f64)
+                .collect(),
             DType::I8 => b.iter().map(|&v| v as i8 as f64).collect(),
             DType::U8 | DType::Bool => b.iter().map(|&v| v as f64).collect(),
         }
@@ -234,12 +307,30 @@ impl RawTensor {
     pub fn to_i64(&self) -> Result<Vec<i64>> {
         let b = &self.bytes;
         Ok(match self.dtype {
-            DType::I64 => b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect(),
-            DType::U64 => b.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
-            DType::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
-            DType::U32 => b.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap()) as i64).collect(),
-            DType::I16 => b.chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]]) as i64).collect(),
-            DType::U16 => b.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as i64).collect(),
+            DType::I64 => b
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            DType::U64 => b
+                .chunks_exact(8)
+                .map(|c| u64::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+            DType::I32 => b
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+            DType::U32 => b
+                .chunks_exact(4)
+                .map(|c| u32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+            DType::I16 => b
+                .chunks_exact(2)
+                .map(|c| i16::from_le_bytes([c[0], c[1]]) as i64)
+                .collect(),
+            DType::U16 => b
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]) as i64)
+                .collect(),
             DType::I8 => b.iter().map(|&v| v as i8 as i64).collect(),
             DType::U8 | DType::Bool => b.iter().map(|&v| v as i64).collect(),
             d => bail!("expected an integer tensor, found {}", d.name()),
@@ -255,12 +346,20 @@ pub fn read_safetensors(path: &Path) -> Result<BTreeMap<String, RawTensor>> {
 
 /// Parse a safetensors buffer (validates the header, offsets and dtypes).
 pub fn parse_safetensors(bytes: &[u8]) -> Result<BTreeMap<String, RawTensor>> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| err!("not a valid safetensors file ({e})"))?;
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| err!("not a valid safetensors file ({e})"))?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
         let dtype = DType::from_st(view.dtype())
             .with_context(|| format!("tensor '{name}' has unsupported dtype {:?}", view.dtype()))?;
-        out.insert(name.clone(), RawTensor { dtype, shape: view.shape().to_vec(), bytes: view.data().to_vec() });
+        out.insert(
+            name.clone(),
+            RawTensor {
+                dtype,
+                shape: view.shape().to_vec(),
+                bytes: view.data().to_vec(),
+            },
+        );
     }
     Ok(out)
 }
@@ -270,8 +369,9 @@ pub fn serialize_safetensors(tensors: &BTreeMap<String, RawTensor>) -> Result<Ve
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
         .iter()
         .map(|(k, t)| {
-            let v = safetensors::tensor::TensorView::new(t.dtype.to_st(), t.shape.clone(), &t.bytes)
-                .map_err(|e| err!("tensor '{k}': {e}"))?;
+            let v =
+                safetensors::tensor::TensorView::new(t.dtype.to_st(), t.shape.clone(), &t.bytes)
+                    .map_err(|e| err!("tensor '{k}': {e}"))?;
             Ok((k.clone(), v))
         })
         .collect::<Result<_>>()?;
@@ -286,5 +386,7 @@ pub fn write_safetensors(path: &Path, tensors: &BTreeMap<String, RawTensor>) -> 
 
 /// Read one f32-convertible tensor by name.
 pub fn get_f32(map: &BTreeMap<String, RawTensor>, name: &str) -> Result<Tensor> {
-    map.get(name).map(|t| t.to_f32()).with_context(|| format!("tensor '{name}' not found"))
+    map.get(name)
+        .map(|t| t.to_f32())
+        .with_context(|| format!("tensor '{name}' not found"))
 }

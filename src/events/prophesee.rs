@@ -1,0 +1,619 @@
+//! Prophesee RAW (EVT 2.0, EVT 3.0) and DAT readers.
+//!
+//! Header: lines starting with `% ` (`% end` optional: data starts at the first line that does
+//! not start with `% `). Geometry from `% format EVT3;width=W;height=H`, `% geometry WxH` or
+//! DAT's `% Width`/`% Height`; without one the sensor is taken as 640x480 (or the size the
+//! caller gives). Events outside the sensor are an error. Times are reported as encoded in the
+//! words (a `% t0` header key is only noted).
+//!
+//! - EVT 2.0: u32 LE words. TIME_HIGH (0x8) holds `t >> 6` (28 bits); CD words (0x0 OFF,
+//!   0x1 ON) hold `t & 63`, x (bits 21..11), y (bits 10..0). CD words before the first
+//!   TIME_HIGH are dropped (their time is unknown), as Metavision does.
+//! - EVT 3.0: u16 LE words. TIME_HIGH (0x8) / TIME_LOW (0x6) give bits 23..12 / 11..0 of a
+//!   24-bit time; a TIME_HIGH that falls by more than half its range is a wrap (+2^24), so
+//!   faery's catch-up words (0x400, 0x800, 0xC00 then the real value) are plain steps.
+//!   ADDR_Y (0x0), ADDR_X (0x2, pol bit 11, one event), VECT_BASE_X (0x3), VECT_12 (0x4) and
+//!   VECT_8 (0x5) masks (LSB = base x, base advances by 12/8).
+//! - DAT: after the header, one byte event type (0x00 Event2D or 0x0C EventCD) and one byte
+//!   record size (8), then records `u32 t, u32 (x: bits 0..13, y: 14..27, p: 28..31)`.
+//!   u32 times that wrap (files over 71 min) are not supported (they read as unsorted).
+
+use super::{EventFileInfo, EventReader, Events, Format, WindowInfo};
+use crate::error::{Context, Result};
+use crate::{bail, err};
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom};
+use std::path::Path;
+
+/// Parsed `% ` header.
+#[derive(Clone, Debug, Default)]
+pub struct Header {
+    pub lines: Vec<String>,
+    /// Byte offset of the first data byte.
+    pub data_start: u64,
+    pub evt: Option<String>,
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+    pub t0: Option<String>,
+    pub dat_version: Option<u32>,
+}
+
+/// Parse the header lines at the start of `head` (the first bytes of the file).
+pub fn parse_header(head: &[u8]) -> Header {
+    let mut h = Header::default();
+    let mut pos = 0usize;
+    while head.len() >= pos + 2 && &head[pos..pos + 2] == b"% " {
+        let end = head[pos..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(head.len(), |e| pos + e + 1);
+        let text = String::from_utf8_lossy(&head[pos..end])
+            .trim_end_matches(['\n', '\r'])
+            .to_string();
+        pos = end;
+        let body = text[2..].trim().to_string();
+        if body.eq_ignore_ascii_case("end") {
+            break;
+        }
+        let mut words = body.split_whitespace();
+        let key = words.next().unwrap_or("").to_ascii_lowercase();
+        let rest: Vec<&str> = words.collect();
+        match key.as_str() {
+            "evt" => h.evt = rest.first().map(|s| s.to_string()),
+            "format" => {
+                let spec = rest.join(" ");
+                let mut parts = spec.split(';');
+                if let Some(f) = parts.next() {
+                    let f = f.trim().to_ascii_uppercase();
+                    h.evt = Some(match f.as_str() {
+                        "EVT3" => "3.0".into(),
+                        "EVT2" => "2.0".into(),
+                        "EVT21" => "2.1".into(),
+                        other => other.to_string(),
+                    });
+                }
+                for kv in parts {
+                    let mut it = kv.splitn(2, '=');
+                    let (k, v) = (
+                        it.next().unwrap_or("").trim(),
+                        it.next().unwrap_or("").trim(),
+                    );
+                    match k {
+                        "width" => h.width = v.parse().ok().or(h.width),
+                        "height" => h.height = v.parse().ok().or(h.height),
+                        _ => {}
+                    }
+                }
+            }
+            "geometry" => {
+                if let Some(g) = rest.first() {
+                    let mut it = g.split('x');
+                    if let (Some(w), Some(hh)) = (it.next(), it.next()) {
+                        if let (Ok(w), Ok(hh)) = (w.parse(), hh.parse()) {
+                            h.width.get_or_insert(w);
+                            h.height.get_or_insert(hh);
+                        }
+                    }
+                }
+            }
+            "width" => h.width = rest.first().and_then(|v| v.parse().ok()).or(h.width),
+            "height" => h.height = rest.first().and_then(|v| v.parse().ok()).or(h.height),
+            "t0" => h.t0 = rest.first().map(|s| s.to_string()),
+            "version" => h.dat_version = rest.first().and_then(|v| v.parse().ok()),
+            _ => {}
+        }
+        h.lines.push(text);
+    }
+    h.data_start = pos as u64;
+    h
+}
+
+/// Header lines longer than this in total are refused.
+const MAX_HEADER: u64 = 1 << 20;
+
+fn open_with_header(path: &Path) -> Result<(BufReader<File>, Header, u64)> {
+    let name = path.display().to_string();
+    let file = File::open(path).with_context(|| format!("{name}: cannot open"))?;
+    let len = file
+        .metadata()
+        .with_context(|| format!("{name}: cannot stat"))?
+        .len();
+    let mut head = Vec::new();
+    (&file)
+        .take(MAX_HEADER)
+        .read_to_end(&mut head)
+        .with_context(|| format!("{name}: cannot read"))?;
+    let h = parse_header(&head);
+    if h.data_start as usize == head.len() && len > MAX_HEADER {
+        bail!("{name}: the '% ' header is longer than {MAX_HEADER} bytes");
+    }
+    let mut r = BufReader::with_capacity(1 << 20, file);
+    r.seek(SeekFrom::Start(h.data_start))
+        .with_context(|| format!("{name}: seek"))?;
+    Ok((r, h, len))
+}
+
+/// Open a `.raw` file as EVT 2.0 or EVT 3.0 from its header.
+pub fn open_raw(path: &Path, geometry: Option<(u32, u32)>) -> Result<Box<dyn EventReader>> {
+    let name = path.display().to_string();
+    let (_, h, _) = open_with_header(path)?;
+    match h.evt.as_deref() {
+        Some("2.0") | Some("2") => Ok(Box::new(RawReader::open(path, Evt::V2, geometry)?)),
+        Some("3.0") | Some("3") => Ok(Box::new(RawReader::open(path, Evt::V3, geometry)?)),
+        Some("2.1") => bail!("{name}: EVT 2.1 RAW files are not supported (EVT 2.0 and 3.0 are); convert with Metavision first"),
+        Some(v) => bail!("{name}: unknown RAW encoding '{v}' in the header (EVT 2.0 and 3.0 are supported)"),
+        None => bail!(
+            "{name}: the header has no '% evt' or '% format' line, so EVT 2.0 cannot be told from EVT 3.0 ({} header lines read); not a Prophesee RAW file?",
+            h.lines.len()
+        ),
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Evt {
+    V2,
+    V3,
+}
+
+#[derive(Clone, Debug, Default)]
+struct Evt3State {
+    high: u64,
+    low: u64,
+    wraps: u64,
+    have_high: bool,
+    y: u16,
+    base_x: u16,
+    pol: u8,
+}
+
+#[derive(Clone, Debug, Default)]
+struct Evt2State {
+    high: u64,
+    wraps: u64,
+    have_high: bool,
+}
+
+/// EVT 2.0 / 3.0 streaming reader.
+pub struct RawReader {
+    info: EventFileInfo,
+    name: String,
+    evt: Evt,
+    file: BufReader<File>,
+    data_start: u64,
+    len: u64,
+    pos: u64,
+    width: u32,
+    height: u32,
+    s3: Evt3State,
+    s2: Evt2State,
+    dropped: u64,
+    emitted: u64,
+    buf: Vec<u8>,
+}
+
+impl RawReader {
+    pub fn open(path: &Path, evt: Evt, geometry: Option<(u32, u32)>) -> Result<RawReader> {
+        let name = path.display().to_string();
+        let (file, h, len) = open_with_header(path)?;
+        let mut info = EventFileInfo::new(
+            path,
+            if evt == Evt::V2 {
+                Format::Evt2
+            } else {
+                Format::Evt3
+            },
+        );
+        let (width, height) = match (h.width, h.height) {
+            (Some(w), Some(hh)) => (w, hh),
+            _ => {
+                let (w, hh) = geometry.unwrap_or((640, 480));
+                info.notes.push(format!(
+                    "the header declares no geometry: assuming {w}x{hh}"
+                ));
+                (w, hh)
+            }
+        };
+        if let Some(t0) = &h.t0 {
+            info.notes.push(format!("header has '% t0 {t0}': times are reported as encoded (add t0 for the recording's time)"));
+        }
+        info.width = Some(width);
+        info.height = Some(height);
+        let mut r = RawReader {
+            info,
+            name,
+            evt,
+            file,
+            data_start: h.data_start,
+            len,
+            pos: h.data_start,
+            width,
+            height,
+            s3: Evt3State::default(),
+            s2: Evt2State::default(),
+            dropped: 0,
+            emitted: 0,
+            buf: Vec::new(),
+        };
+        r.rewind()?;
+        Ok(r)
+    }
+
+    fn check(&self, x: u16, y: u16) -> Result<()> {
+        if x as u32 >= self.width || y as u32 >= self.height {
+            bail!(
+                "{}: event {} at ({x}, {y}) is outside the {}x{} sensor (byte {})",
+                self.name,
+                self.emitted,
+                self.width,
+                self.height,
+                self.pos
+            );
+        }
+        Ok(())
+    }
+
+    fn decode_evt3(&mut self, words: &[u8], out: &mut Events) -> Result<()> {
+        for (wi, w) in words.chunks_exact(2).enumerate() {
+            let w = u16::from_le_bytes([w[0], w[1]]);
+            let ty = w >> 12;
+            let s = &mut self.s3;
+            match ty {
+                0x0 => s.y = w & 0x7FF,
+                0x2 => {
+                    let x = w & 0x7FF;
+                    let p = ((w >> 11) & 1) as u8;
+                    if s.have_high {
+                        let t = ((s.wraps << 24) | (s.high << 12) | s.low) as i64;
+                        let y = s.y;
+                        self.pos_hint(wi * 2);
+                        self.check(x, y)?;
+                        out.push(t, x, y, p);
+                        self.emitted += 1;
+                    } else {
+                        self.dropped += 1;
+                    }
+                }
+                0x3 => {
+                    s.base_x = w & 0x7FF;
+                    s.pol = ((w >> 11) & 1) as u8;
+                }
+                0x4 | 0x5 => {
+                    let (bits, mask) = if ty == 0x4 {
+                        (12u16, w & 0xFFF)
+                    } else {
+                        (8u16, w & 0xFF)
+                    };
+                    if s.have_high {
+                        let t = ((s.wraps << 24) | (s.high << 12) | s.low) as i64;
+                        let (y, base, p) = (s.y, s.base_x, s.pol);
+                        for b in 0..bits {
+                            if mask >> b & 1 == 1 {
+                                let x = base.wrapping_add(b);
+                                self.pos_hint(wi * 2);
+                                self.check(x, y)?;
+                                out.push(t, x, y, p);
+                                self.emitted += 1;
+                            }
+                        }
+                    } else {
+                        self.dropped += mask.count_ones() as u64;
+                    }
+                    self.s3.base_x = self.s3.base_x.wrapping_add(bits);
+                }
+                0x6 => s.low = (w & 0xFFF) as u64,
+                0x8 => {
+                    let nh = (w & 0xFFF) as u64;
+                    if s.have_high && nh < s.high && s.high - nh > 0x800 {
+                        s.wraps += 1;
+                    }
+                    s.high = nh;
+                    s.have_high = true;
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    fn decode_evt2(&mut self, words: &[u8], out: &mut Events) -> Result<()> {
+        for (wi, w) in words.chunks_exact(4).enumerate() {
+            let w = u32::from_le_bytes([w[0], w[1], w[2], w[3]]);
+            let ty = w >> 28;
+            match ty {
+                0x0 | 0x1 => {
+                    if self.s2.have_high {
+                        let t = ((self.s2.wraps << 34)
+                            | (self.s2.high << 6)
+                            | ((w >> 22) & 0x3F) as u64) as i64;
+                        let x = ((w >> 11) & 0x7FF) as u16;
+                        let y = (w & 0x7FF) as u16;
+                        self.pos_hint(wi * 4);
+                        self.check(x, y)?;
+                        out.push(t, x, y, ty as u8);
+                        self.emitted += 1;
+                    } else {
+                        self.dropped += 1;
+                    }
+                }
+                0x8 => {
+                    let nh = (w & 0x0FFF_FFFF) as u64;
+                    if self.s2.have_high && nh < self.s2.high && self.s2.high - nh > 0x0800_0000 {
+                        self.s2.wraps += 1;
+                    }
+                    self.s2.high = nh;
+                    self.s2.have_high = true;
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    fn pos_hint(&mut self, _off: usize) {}
+}
+
+impl EventReader for RawReader {
+    fn info(&self) -> &EventFileInfo {
+        &self.info
+    }
+    fn rewind(&mut self) -> Result<()> {
+        self.file
+            .seek(SeekFrom::Start(self.data_start))
+            .with_context(|| format!("{}: seek", self.name))?;
+        self.pos = self.data_start;
+        self.s3 = Evt3State::default();
+        self.s2 = Evt2State::default();
+        self.dropped = 0;
+        self.emitted = 0;
+        Ok(())
+    }
+    fn read_chunk(&mut self, max: usize) -> Result<Option<Events>> {
+        let word = if self.evt == Evt::V2 { 4 } else { 2 };
+        // Roughly max events: EVT3 uses about 2 words per event, EVT2 about 1.
+        let want = (max.max(1) * 2 * word).min(1 << 24);
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.resize(want, 0);
+        let mut got = 0;
+        while got < want {
+            let n = self
+                .file
+                .read(&mut buf[got..])
+                .with_context(|| format!("{}: read error", self.name))?;
+            if n == 0 {
+                break;
+            }
+            got += n;
+        }
+        if got == 0 {
+            self.buf = buf;
+            if self.dropped > 0
+                && !self
+                    .info
+                    .notes
+                    .iter()
+                    .any(|n| n.contains("before the first TIME_HIGH"))
+            {
+                self.info.notes.push(format!(
+                    "{} events before the first TIME_HIGH word were dropped",
+                    self.dropped
+                ));
+            }
+            return Ok(None);
+        }
+        if got % word != 0 {
+            bail!(
+                "{}: truncated: the data ends inside a {}-byte word (byte {} of {})",
+                self.name,
+                word,
+                self.pos + got as u64,
+                self.len
+            );
+        }
+        let mut out = Events::with_capacity(got / word);
+        if self.evt == Evt::V2 {
+            self.decode_evt2(&buf[..got], &mut out)?;
+        } else {
+            self.decode_evt3(&buf[..got], &mut out)?;
+        }
+        self.pos += got as u64;
+        self.buf = buf;
+        Ok(Some(out))
+    }
+    fn progress(&self) -> (u64, u64) {
+        (self.pos, self.len)
+    }
+}
+
+/// Random access to fixed-size records sorted by time (DAT, NumPy).
+pub trait Indexed {
+    fn name(&self) -> String;
+    fn count(&self) -> u64;
+    fn t_at(&mut self, i: u64) -> Result<i64>;
+    fn read_range(&mut self, a: u64, b: u64) -> Result<Events>;
+}
+
+/// Binary-search window over an [`Indexed`] source; checks the boundaries and the window.
+pub fn indexed_window<I: Indexed + ?Sized>(
+    src: &mut I,
+    t_end: i64,
+    n: usize,
+) -> Result<(Events, WindowInfo)> {
+    let (mut lo, mut hi) = (0u64, src.count());
+    while lo < hi {
+        let mid = lo + (hi - lo) / 2;
+        if src.t_at(mid)? < t_end {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    let end = lo;
+    if end < src.count() && end > 0 && src.t_at(end - 1)? >= t_end {
+        bail!(
+            "{}: timestamps are not sorted around event {end}",
+            src.name()
+        );
+    }
+    let start = end.saturating_sub(n as u64);
+    let ev = src.read_range(start, end)?;
+    if let Some(i) = ev.first_unsorted() {
+        bail!(
+            "{}: timestamps decrease at event {} ({} µs, then {} µs): the file is not sorted by time",
+            src.name(),
+            start + i as u64,
+            ev.t[i - 1],
+            ev.t[i]
+        );
+    }
+    Ok((ev, WindowInfo { t_end, start, end }))
+}
+
+/// Prophesee DAT reader (random access).
+pub struct DatReader {
+    info: EventFileInfo,
+    name: String,
+    file: File,
+    data_start: u64,
+    n: u64,
+    pos: u64,
+    width: u32,
+    height: u32,
+}
+
+impl DatReader {
+    pub fn open(path: &Path, geometry: Option<(u32, u32)>) -> Result<DatReader> {
+        let name = path.display().to_string();
+        let (mut r, h, len) = open_with_header(path)?;
+        r.seek(SeekFrom::Start(h.data_start))
+            .with_context(|| format!("{name}: seek"))?;
+        let mut ts = [0u8; 2];
+        r.read_exact(&mut ts).map_err(|_| {
+            err!(
+                "{name}: truncated: no event type/size bytes after the header (byte {})",
+                h.data_start
+            )
+        })?;
+        let (ty, size) = (ts[0], ts[1]);
+        if ty != 0x00 && ty != 0x0C {
+            bail!("{name}: DAT event type 0x{ty:02X} is not a CD event type (0x00 Event2D or 0x0C EventCD)");
+        }
+        if size != 8 {
+            bail!("{name}: DAT event size {size} (expected 8 bytes)");
+        }
+        let data_start = h.data_start + 2;
+        let body = len - data_start;
+        if body % 8 != 0 {
+            bail!("{name}: truncated: {} bytes of data is not a whole number of 8-byte records (last record at byte {})", body, data_start + body / 8 * 8);
+        }
+        let mut info = EventFileInfo::new(path, Format::Dat);
+        let (width, height) = match (h.width, h.height) {
+            (Some(w), Some(hh)) => (w, hh),
+            _ => {
+                let (w, hh) = geometry.unwrap_or((640, 480));
+                info.notes.push(format!(
+                    "the header declares no geometry: assuming {w}x{hh}"
+                ));
+                (w, hh)
+            }
+        };
+        info.width = Some(width);
+        info.height = Some(height);
+        info.count = Some(body / 8);
+        info.notes.push(format!("event type 0x{ty:02X}"));
+        let mut d = DatReader {
+            info,
+            name,
+            file: r.into_inner(),
+            data_start,
+            n: body / 8,
+            pos: 0,
+            width,
+            height,
+        };
+        if d.n > 0 {
+            let n = d.n;
+            d.info.t_first = Some(d.t_at(0)?);
+            d.info.t_last = Some(d.t_at(n - 1)?);
+        }
+        Ok(d)
+    }
+}
+
+impl Indexed for DatReader {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn count(&self) -> u64 {
+        self.n
+    }
+    fn t_at(&mut self, i: u64) -> Result<i64> {
+        let mut b = [0u8; 4];
+        self.file
+            .seek(SeekFrom::Start(self.data_start + i * 8))
+            .with_context(|| format!("{}: seek", self.name))?;
+        self.file
+            .read_exact(&mut b)
+            .with_context(|| format!("{}: read at record {i}", self.name))?;
+        Ok(u32::from_le_bytes(b) as i64)
+    }
+    fn read_range(&mut self, a: u64, b: u64) -> Result<Events> {
+        let n = (b - a) as usize;
+        let mut raw = vec![0u8; n.checked_mul(8).context("range too large")?];
+        self.file
+            .seek(SeekFrom::Start(self.data_start + a * 8))
+            .with_context(|| format!("{}: seek", self.name))?;
+        self.file
+            .read_exact(&mut raw)
+            .with_context(|| format!("{}: read records {a}..{b}", self.name))?;
+        let mut ev = Events::with_capacity(n);
+        for (k, r) in raw.chunks_exact(8).enumerate() {
+            let t = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as i64;
+            let d = u32::from_le_bytes([r[4], r[5], r[6], r[7]]);
+            let x = (d & 0x3FFF) as u16;
+            let y = ((d >> 14) & 0x3FFF) as u16;
+            let p = d >> 28;
+            let i = a + k as u64;
+            if p > 1 {
+                bail!(
+                    "{}: record {i} has polarity {p} (expected 0 or 1)",
+                    self.name
+                );
+            }
+            if x as u32 >= self.width || y as u32 >= self.height {
+                bail!(
+                    "{}: record {i} at ({x}, {y}) is outside the {}x{} sensor",
+                    self.name,
+                    self.width,
+                    self.height
+                );
+            }
+            ev.push(t, x, y, p as u8);
+        }
+        Ok(ev)
+    }
+}
+
+impl EventReader for DatReader {
+    fn info(&self) -> &EventFileInfo {
+        &self.info
+    }
+    fn rewind(&mut self) -> Result<()> {
+        self.pos = 0;
+        Ok(())
+    }
+    fn read_chunk(&mut self, max: usize) -> Result<Option<Events>> {
+        if self.pos >= self.n {
+            return Ok(None);
+        }
+        let b = (self.pos + max.max(1) as u64).min(self.n);
+        let ev = self.read_range(self.pos, b)?;
+        self.pos = b;
+        Ok(Some(ev))
+    }
+    fn progress(&self) -> (u64, u64) {
+        (self.pos, self.n)
+    }
+    fn window_before(&mut self, t_end: i64, n: usize) -> Result<(Events, WindowInfo)> {
+        indexed_window(self, t_end, n)
+    }
+}

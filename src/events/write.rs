@@ -1,0 +1,456 @@
+//! Event writers for `bicmp events convert`: `.txt`, `.npz` and DSEC-layout `.h5`, all
+//! streaming (memory stays at one chunk) and atomic (temp file, then rename).
+//!
+//! - `.txt`: `t x y p` per line, t in seconds with 6 decimals (exact µs), in the file's time
+//!   base (absolute for DSEC input).
+//! - `.npz`: ZIP_STORED members `t.npy` (<i8 µs), `x.npy`, `y.npy` (<u2), `p.npy` (|u1), like
+//!   `numpy.savez`; members are limited to 4 GiB (no zip64 writing).
+//! - `.h5`: `/events/{x,y,p,t}` (u2, u2, u1, u4 relative µs), `/ms_to_idx` (u8),
+//!   `/t_offset` (i8 scalar), contiguous and unfiltered (see [`super::h5write`]). The offset
+//!   is the input's `t_offset` for DSEC input; otherwise 0 when all times fit in u32, else the
+//!   first event's time. Requires time-sorted input.
+
+use super::h5write::{self, DatasetSpec, H5Type, SUPERBLOCK_SIZE};
+use super::{scan, EventReader, Events, Format, CHUNK};
+use crate::error::{Context, Result};
+use crate::io::atomic_write_with;
+use crate::{bail, err};
+use std::fs::File;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
+use std::path::Path;
+
+/// Output formats of [`convert`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutFormat {
+    Text,
+    Npz,
+    DsecH5,
+}
+
+impl OutFormat {
+    pub fn from_path(p: &Path) -> Result<OutFormat> {
+        let ext = p
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        Ok(match ext.as_str() {
+            "txt" => OutFormat::Text,
+            "npz" => OutFormat::Npz,
+            "h5" | "hdf5" => OutFormat::DsecH5,
+            _ => bail!(
+                "{}: unknown output format '.{ext}' (supported: .txt, .npz, .h5)",
+                p.display()
+            ),
+        })
+    }
+}
+
+/// What [`convert`] did.
+#[derive(Clone, Debug, Default)]
+pub struct ConvertReport {
+    pub events: u64,
+    pub t_offset: i64,
+    pub warnings: Vec<String>,
+}
+
+/// Progress callback: (done, total, phase).
+pub type Progress<'a> = &'a mut dyn FnMut(u64, u64, &str);
+
+/// Convert everything `r` holds into `out` (format from its extension).
+pub fn convert(r: &mut dyn EventReader, out: &Path, progress: Progress) -> Result<ConvertReport> {
+    let fmt = OutFormat::from_path(out)?;
+    let name = r.info().name();
+    let mut rep = ConvertReport::default();
+    // A counting pass when the count or (for h5) the time range is unknown.
+    let info = r.info().clone();
+    let need_scan = info.count.is_none()
+        || (fmt == OutFormat::DsecH5 && (info.t_first.is_none() || info.t_last.is_none()));
+    let (count, t_first, t_last) = if need_scan {
+        let s = scan(r, |d, t| progress(d, t, "counting"))?;
+        if let Some(i) = s.first_unsorted {
+            if fmt == OutFormat::DsecH5 {
+                bail!("{name}: timestamps decrease at event {i}: a DSEC .h5 needs time-sorted events (its ms_to_idx would be wrong)");
+            }
+        }
+        (s.count, s.t_first, s.t_last)
+    } else {
+        (info.count.unwrap_or(0), info.t_first, info.t_last)
+    };
+    rep.events = count;
+    r.rewind()?;
+    match fmt {
+        OutFormat::Text => atomic_write_with(out, |tmp| write_text(r, tmp, &mut rep, progress))?,
+        OutFormat::Npz => {
+            atomic_write_with(out, |tmp| write_npz(r, tmp, count, &mut rep, progress))?
+        }
+        OutFormat::DsecH5 => {
+            let t_offset = if info.format == Format::DsecH5 {
+                info.t_offset
+            } else {
+                match (t_first, t_last) {
+                    (Some(a), Some(b)) if a >= 0 && b <= u32::MAX as i64 => 0,
+                    (Some(a), _) => a,
+                    _ => 0,
+                }
+            };
+            if let (Some(a), Some(b)) = (t_first, t_last) {
+                if a - t_offset < 0 || b - t_offset > u32::MAX as i64 {
+                    bail!("{name}: times {a}..{b} µs do not fit DSEC's u32 µs relative to t_offset {t_offset} (span over 71 min)");
+                }
+            }
+            rep.t_offset = t_offset;
+            atomic_write_with(out, |tmp| {
+                write_dsec_h5(r, tmp, count, t_offset, &mut rep, progress)
+            })?
+        }
+    }
+    Ok(rep)
+}
+
+/// Check time order across chunks; returns the first decreasing index.
+struct OrderCheck {
+    last: i64,
+    seen: u64,
+    first_bad: Option<u64>,
+}
+
+impl OrderCheck {
+    fn new() -> Self {
+        OrderCheck {
+            last: i64::MIN,
+            seen: 0,
+            first_bad: None,
+        }
+    }
+    fn feed(&mut self, ev: &Events) {
+        for (i, &t) in ev.t.iter().enumerate() {
+            if t < self.last && self.first_bad.is_none() {
+                self.first_bad = Some(self.seen + i as u64);
+            }
+            self.last = t;
+        }
+        self.seen += ev.len() as u64;
+    }
+}
+
+/// Format µs as seconds with 6 decimals, exactly.
+pub fn us_to_seconds(t: i64) -> String {
+    let sign = if t < 0 { "-" } else { "" };
+    let a = t.unsigned_abs();
+    format!("{sign}{}.{:06}", a / 1_000_000, a % 1_000_000)
+}
+
+fn write_text(
+    r: &mut dyn EventReader,
+    tmp: &Path,
+    rep: &mut ConvertReport,
+    progress: Progress,
+) -> Result<()> {
+    let f = File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    let mut w = BufWriter::with_capacity(1 << 20, f);
+    let mut oc = OrderCheck::new();
+    let mut line = String::with_capacity(64);
+    while let Some(ev) = r.read_chunk(CHUNK)? {
+        oc.feed(&ev);
+        for i in 0..ev.len() {
+            use std::fmt::Write as _;
+            line.clear();
+            let _ = writeln!(
+                line,
+                "{} {} {} {}",
+                us_to_seconds(ev.t[i]),
+                ev.x[i],
+                ev.y[i],
+                ev.p[i]
+            );
+            w.write_all(line.as_bytes()).context("write")?;
+        }
+        let (d, t) = r.progress();
+        progress(d, t, "writing");
+    }
+    w.flush().context("write")?;
+    if let Some(i) = oc.first_bad {
+        rep.warnings.push(format!(
+            "timestamps decrease at event {i}: the file order was kept"
+        ));
+    }
+    Ok(())
+}
+
+fn npy_header(descr: &str, n: u64) -> Vec<u8> {
+    let dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({n},), }}");
+    let mut total = 10 + dict.len() + 1;
+    total = total.div_ceil(64) * 64;
+    let pad = total - 10 - dict.len() - 1;
+    let mut h = Vec::with_capacity(total);
+    h.extend_from_slice(b"\x93NUMPY\x01\x00");
+    h.extend_from_slice(&((total - 10) as u16).to_le_bytes());
+    h.extend_from_slice(dict.as_bytes());
+    h.extend(std::iter::repeat_n(b' ', pad));
+    h.push(b'\n');
+    h
+}
+
+struct ZipMember {
+    name: &'static str,
+    local_off: u64,
+    data_off: u64,
+    size: u64,
+    crc: crc32fast::Hasher,
+    written: u64,
+}
+
+fn local_header(name: &str, crc: u32, size: u32) -> Vec<u8> {
+    let mut h = Vec::with_capacity(30 + name.len());
+    h.extend_from_slice(&0x0403_4b50u32.to_le_bytes());
+    h.extend_from_slice(&20u16.to_le_bytes()); // version needed
+    h.extend_from_slice(&0u16.to_le_bytes()); // flags
+    h.extend_from_slice(&0u16.to_le_bytes()); // stored
+    h.extend_from_slice(&0u16.to_le_bytes()); // time
+    h.extend_from_slice(&0x0021u16.to_le_bytes()); // date 1980-01-01
+    h.extend_from_slice(&crc.to_le_bytes());
+    h.extend_from_slice(&size.to_le_bytes());
+    h.extend_from_slice(&size.to_le_bytes());
+    h.extend_from_slice(&(name.len() as u16).to_le_bytes());
+    h.extend_from_slice(&0u16.to_le_bytes());
+    h.extend_from_slice(name.as_bytes());
+    h
+}
+
+fn write_npz(
+    r: &mut dyn EventReader,
+    tmp: &Path,
+    n: u64,
+    rep: &mut ConvertReport,
+    progress: Progress,
+) -> Result<()> {
+    let mut f = File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    let specs: [(&'static str, &str, u64); 4] = [
+        ("t.npy", "<i8", 8),
+        ("x.npy", "<u2", 2),
+        ("y.npy", "<u2", 2),
+        ("p.npy", "|u1", 1),
+    ];
+    let mut members = Vec::new();
+    let mut off = 0u64;
+    for (name, descr, es) in specs {
+        let hdr = npy_header(descr, n);
+        let size = hdr.len() as u64 + n.checked_mul(es).context("too many events")?;
+        if size > u32::MAX as u64 {
+            bail!("{}: {name} would be {size} bytes: .npz output is limited to 4 GiB per array (use .h5)", tmp.display());
+        }
+        let lh = local_header(name, 0, size as u32);
+        let mut crc = crc32fast::Hasher::new();
+        crc.update(&hdr);
+        let data_off = off + lh.len() as u64;
+        f.seek(SeekFrom::Start(off)).context("seek")?;
+        f.write_all(&lh).context("write")?;
+        f.write_all(&hdr).context("write")?;
+        members.push(ZipMember {
+            name,
+            local_off: off,
+            data_off: data_off + hdr.len() as u64,
+            size,
+            crc,
+            written: 0,
+        });
+        off = data_off + size;
+    }
+    let mut oc = OrderCheck::new();
+    let mut buf = Vec::new();
+    let mut total = 0u64;
+    while let Some(ev) = r.read_chunk(CHUNK)? {
+        oc.feed(&ev);
+        if total + ev.len() as u64 > n {
+            bail!("the input yielded more events than counted ({n}); did the file change?");
+        }
+        for (k, m) in members.iter_mut().enumerate() {
+            buf.clear();
+            match k {
+                0 => {
+                    ev.t.iter()
+                        .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()))
+                }
+                1 => {
+                    ev.x.iter()
+                        .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()))
+                }
+                2 => {
+                    ev.y.iter()
+                        .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()))
+                }
+                _ => buf.extend_from_slice(&ev.p),
+            }
+            f.seek(SeekFrom::Start(m.data_off + m.written))
+                .context("seek")?;
+            f.write_all(&buf).context("write")?;
+            m.crc.update(&buf);
+            m.written += buf.len() as u64;
+        }
+        total += ev.len() as u64;
+        let (d, t) = r.progress();
+        progress(d, t, "writing");
+    }
+    if total != n {
+        bail!("the input yielded {total} events, {n} were counted; did the file change?");
+    }
+    // Patch CRCs and write the central directory.
+    let mut cd = Vec::new();
+    for m in &members {
+        let crc = m.crc.clone().finalize();
+        f.seek(SeekFrom::Start(m.local_off + 14)).context("seek")?;
+        f.write_all(&crc.to_le_bytes()).context("write")?;
+        cd.extend_from_slice(&0x0201_4b50u32.to_le_bytes());
+        cd.extend_from_slice(&20u16.to_le_bytes());
+        cd.extend_from_slice(&20u16.to_le_bytes());
+        cd.extend_from_slice(&0u16.to_le_bytes());
+        cd.extend_from_slice(&0u16.to_le_bytes());
+        cd.extend_from_slice(&0u16.to_le_bytes());
+        cd.extend_from_slice(&0x0021u16.to_le_bytes());
+        cd.extend_from_slice(&crc.to_le_bytes());
+        cd.extend_from_slice(&(m.size as u32).to_le_bytes());
+        cd.extend_from_slice(&(m.size as u32).to_le_bytes());
+        cd.extend_from_slice(&(m.name.len() as u16).to_le_bytes());
+        cd.extend_from_slice(&[0u8; 8]); // extra len, comment len, disk, internal attrs
+        cd.extend_from_slice(&0u32.to_le_bytes()); // external attrs
+        let lo = u32::try_from(m.local_off)
+            .map_err(|_| err!(".npz output over 4 GiB is not supported (use .h5)"))?;
+        cd.extend_from_slice(&lo.to_le_bytes());
+        cd.extend_from_slice(m.name.as_bytes());
+    }
+    let cd_off = u32::try_from(off)
+        .map_err(|_| err!(".npz output over 4 GiB is not supported (use .h5)"))?;
+    f.seek(SeekFrom::Start(off)).context("seek")?;
+    f.write_all(&cd).context("write")?;
+    let mut eocd = Vec::new();
+    eocd.extend_from_slice(&0x0605_4b50u32.to_le_bytes());
+    eocd.extend_from_slice(&[0u8; 4]);
+    eocd.extend_from_slice(&4u16.to_le_bytes());
+    eocd.extend_from_slice(&4u16.to_le_bytes());
+    eocd.extend_from_slice(&(cd.len() as u32).to_le_bytes());
+    eocd.extend_from_slice(&cd_off.to_le_bytes());
+    eocd.extend_from_slice(&0u16.to_le_bytes());
+    f.write_all(&eocd).context("write")?;
+    f.flush().context("write")?;
+    if let Some(i) = oc.first_bad {
+        rep.warnings.push(format!(
+            "timestamps decrease at event {i}: the file order was kept"
+        ));
+    }
+    Ok(())
+}
+
+fn write_dsec_h5(
+    r: &mut dyn EventReader,
+    tmp: &Path,
+    n: u64,
+    t_offset: i64,
+    _rep: &mut ConvertReport,
+    progress: Progress,
+) -> Result<()> {
+    let name = r.info().name();
+    let mut f = File::create(tmp).with_context(|| format!("{}: cannot create", tmp.display()))?;
+    f.write_all(&[0u8; SUPERBLOCK_SIZE as usize])
+        .context("write")?;
+    let ax = SUPERBLOCK_SIZE;
+    let ay = ax + 2 * n;
+    let ap = ay + 2 * n;
+    let at = ap + n;
+    let amid = at + 4 * n;
+    let mut ms_to_idx: Vec<u64> = Vec::new();
+    let mut oc = OrderCheck::new();
+    let mut written = 0u64;
+    let mut buf = Vec::new();
+    while let Some(ev) = r.read_chunk(CHUNK)? {
+        oc.feed(&ev);
+        if let Some(i) = oc.first_bad {
+            bail!("{name}: timestamps decrease at event {i}: a DSEC .h5 needs time-sorted events");
+        }
+        if written + ev.len() as u64 > n {
+            bail!("{name}: the input yielded more events than counted ({n}); did the file change?");
+        }
+        let mut rel = Vec::with_capacity(ev.len());
+        for (i, &t) in ev.t.iter().enumerate() {
+            let v = t - t_offset;
+            if !(0..=u32::MAX as i64).contains(&v) {
+                bail!("{name}: event {} at {t} µs does not fit DSEC's u32 µs relative to t_offset {t_offset}", written + i as u64);
+            }
+            let v = v as u64;
+            while (ms_to_idx.len() as u64) * 1000 <= v {
+                ms_to_idx.push(written + i as u64);
+            }
+            rel.push(v as u32);
+        }
+        let mut put = |addr: u64, bytes: &[u8]| -> Result<()> {
+            f.seek(SeekFrom::Start(addr)).context("seek")?;
+            f.write_all(bytes).context("write")
+        };
+        buf.clear();
+        ev.x.iter()
+            .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()));
+        put(ax + 2 * written, &buf)?;
+        buf.clear();
+        ev.y.iter()
+            .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()));
+        put(ay + 2 * written, &buf)?;
+        put(ap + written, &ev.p)?;
+        buf.clear();
+        rel.iter()
+            .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()));
+        put(at + 4 * written, &buf)?;
+        written += ev.len() as u64;
+        let (d, t) = r.progress();
+        progress(d, t, "writing");
+    }
+    if written != n {
+        bail!("{name}: the input yielded {written} events, {n} were counted; did the file change?");
+    }
+    f.seek(SeekFrom::Start(amid)).context("seek")?;
+    buf.clear();
+    ms_to_idx
+        .iter()
+        .for_each(|v| buf.extend_from_slice(&v.to_le_bytes()));
+    f.write_all(&buf).context("write")?;
+    let aoff = amid + buf.len() as u64;
+    f.write_all(&t_offset.to_le_bytes()).context("write")?;
+    let ds = vec![
+        DatasetSpec {
+            path: "events/x".into(),
+            dtype: H5Type::U16,
+            shape: vec![n],
+            addr: ax,
+        },
+        DatasetSpec {
+            path: "events/y".into(),
+            dtype: H5Type::U16,
+            shape: vec![n],
+            addr: ay,
+        },
+        DatasetSpec {
+            path: "events/p".into(),
+            dtype: H5Type::U8,
+            shape: vec![n],
+            addr: ap,
+        },
+        DatasetSpec {
+            path: "events/t".into(),
+            dtype: H5Type::U32,
+            shape: vec![n],
+            addr: at,
+        },
+        DatasetSpec {
+            path: "ms_to_idx".into(),
+            dtype: H5Type::U64,
+            shape: vec![ms_to_idx.len() as u64],
+            addr: amid,
+        },
+        DatasetSpec {
+            path: "t_offset".into(),
+            dtype: H5Type::I64,
+            shape: vec![],
+            addr: aoff,
+        },
+    ];
+    h5write::finish(&mut f, &ds)?;
+    Ok(())
+}
