@@ -21,6 +21,9 @@ enum Cmd {
     /// Event files: info, convert, represent.
     #[command(subcommand)]
     Events(bicmp::events::cli::EventsCmd),
+    /// Frames: warp a left frame into the left event camera.
+    #[command(subcommand)]
+    Frame(bicmp::io::frame_cli::FrameCmd),
 }
 
 fn run(cli: Cli) -> bicmp::Result<()> {
@@ -30,6 +33,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
             Ok(())
         }
         Cmd::Events(c) => bicmp::events::cli::run(c),
+        Cmd::Frame(c) => bicmp::io::frame_cli::run(c),
     }
 }
 
