@@ -71,19 +71,38 @@ fn written_h5_has_dsec_layout_and_windows() {
     let mut a = events::open(&data("dsec-mini/events/events.h5")).unwrap();
     let mut b = events::open(&out).unwrap();
     for t in [49599402840i64, 49599502840] {
-        assert_eq!(a.window_before(t, 800_000).unwrap(), b.window_before(t, 800_000).unwrap());
+        assert_eq!(
+            a.window_before(t, 800_000).unwrap(),
+            b.window_before(t, 800_000).unwrap()
+        );
     }
     // ms_to_idx equals the original (same np.unique/cumsum rule).
     let fa = bicmp::events::dsec::open_h5(&data("dsec-mini/events/events.h5")).unwrap();
     let fb = bicmp::events::dsec::open_h5(&out).unwrap();
-    let ma: Vec<u64> = fa.dataset("/ms_to_idx").unwrap().read_array::<u64>().unwrap().into_iter().collect();
-    let mb: Vec<u64> = fb.dataset("/ms_to_idx").unwrap().read_array::<u64>().unwrap().into_iter().collect();
+    let ma: Vec<u64> = fa
+        .dataset("/ms_to_idx")
+        .unwrap()
+        .read_array::<u64>()
+        .unwrap()
+        .into_iter()
+        .collect();
+    let mb: Vec<u64> = fb
+        .dataset("/ms_to_idx")
+        .unwrap()
+        .read_array::<u64>()
+        .unwrap()
+        .into_iter()
+        .collect();
     assert_eq!(ma, mb);
 }
 
 #[test]
 fn h5py_reads_our_h5_when_available() {
-    let ok = Command::new("python3").args(["-c", "import h5py"]).output().map(|o| o.status.success()).unwrap_or(false);
+    let ok = Command::new("python3")
+        .args(["-c", "import h5py"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
     if !ok {
         eprintln!("SKIP h5py_reads_our_h5_when_available: python3 with h5py not installed");
         return;
@@ -95,7 +114,10 @@ fn h5py_reads_our_h5_when_available() {
         "import h5py, hashlib, numpy as np\nf = h5py.File('{}', 'r')\nt = f['events/t'][:].astype('<i8') + int(f['t_offset'][()])\nh = hashlib.sha256(t.tobytes() + f['events/x'][:].astype('<u2').tobytes() + f['events/y'][:].astype('<u2').tobytes() + f['events/p'][:].astype('u1').tobytes())\nprint(h.hexdigest(), len(f['ms_to_idx']))",
         out.display()
     );
-    let o = Command::new("python3").args(["-c", &script]).output().unwrap();
+    let o = Command::new("python3")
+        .args(["-c", &script])
+        .output()
+        .unwrap();
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(s.split_whitespace().next(), Some(SUB_SHA));
@@ -105,7 +127,10 @@ fn h5py_reads_our_h5_when_available() {
 fn err_of(p: &Path) -> String {
     match events::open(p) {
         Err(e) => e.0,
-        Ok(mut r) => read_all(r.as_mut()).err().map(|e| e.0).unwrap_or_else(|| "no error".into()),
+        Ok(mut r) => read_all(r.as_mut())
+            .err()
+            .map(|e| e.0)
+            .unwrap_or_else(|| "no error".into()),
     }
 }
 
@@ -137,11 +162,18 @@ fn unknown_and_misdetected_formats() {
     let d = tmpdir("fmt");
     let p = d.join("x.bin");
     std::fs::write(&p, b"\x00\x01garbage").unwrap();
-    assert!(err_of(&p).contains("unknown event file format"), "{}", err_of(&p));
+    assert!(
+        err_of(&p).contains("unknown event file format"),
+        "{}",
+        err_of(&p)
+    );
     let p = d.join("x.h5");
     std::fs::write(&p, b"0.1 1 2 1\n").unwrap();
     let e = err_of(&p);
-    assert!(e.contains("extension says HDF5") || e.contains("not"), "{e}");
+    assert!(
+        e.contains("extension says HDF5") || e.contains("not"),
+        "{e}"
+    );
     let p = d.join("x.raw");
     std::fs::write(&p, b"% date today\n\x00\x00\x00\x00").unwrap();
     assert!(err_of(&p).contains("no '% evt'"), "{}", err_of(&p));
@@ -155,7 +187,11 @@ fn unknown_and_misdetected_formats() {
 fn unsorted_timestamps() {
     let d = tmpdir("unsorted");
     let p = d.join("u.txt");
-    std::fs::write(&p, "0.000010 1 1 1\n0.000020 2 2 0\n0.000015 3 3 1\n0.000030 4 4 1\n").unwrap();
+    std::fs::write(
+        &p,
+        "0.000010 1 1 1\n0.000020 2 2 0\n0.000015 3 3 1\n0.000030 4 4 1\n",
+    )
+    .unwrap();
     let mut r = events::open(&p).unwrap();
     let e = r.window_before(100, 10).unwrap_err().0;
     assert!(e.contains("not sorted") && e.contains("event 2"), "{e}");
@@ -166,7 +202,9 @@ fn unsorted_timestamps() {
     };
     assert!(rep.warnings.iter().any(|w| w.contains("decrease")));
     let mut r = events::open(&p).unwrap();
-    let e = write::convert(r.as_mut(), &d.join("o.h5"), &mut |_, _, _| {}).unwrap_err().0;
+    let e = write::convert(r.as_mut(), &d.join("o.h5"), &mut |_, _, _| {})
+        .unwrap_err()
+        .0;
     assert!(e.contains("sorted"), "{e}");
     assert!(!d.join("o.h5").exists());
 }
@@ -177,7 +215,10 @@ fn coordinates_outside_the_sensor() {
     let p = d.join("e.txt");
     std::fs::write(&p, "4 3\n0.000010 1 1 1\n0.000020 4 2 0\n").unwrap();
     let e = err_of(&p);
-    assert!(e.contains("outside the 4x3 sensor") && e.contains("line 3"), "{e}");
+    assert!(
+        e.contains("outside the 4x3 sensor") && e.contains("line 3"),
+        "{e}"
+    );
     // Without a declared geometry, represent drops events outside the frame and says so.
     let p = d.join("f.txt");
     std::fs::write(&p, "0.000010 1 1 1\n0.000020 700 2 0\n").unwrap();
@@ -185,27 +226,50 @@ fn coordinates_outside_the_sensor() {
     assert!(rep.warnings.iter().any(|w| w.contains("outside")));
     assert_eq!(s.data.iter().filter(|&&v| v != 0.0).count(), 10);
     // Raw coordinates outside the rectify map.
-    let map = events::RectifyMap { width: 2, height: 2, data: vec![0.5; 8] };
+    let map = events::RectifyMap {
+        width: 2,
+        height: 2,
+        data: vec![0.5; 8],
+    };
     let mut r = events::open(&p).unwrap();
-    let e = events::repr::represent_with(r.as_mut(), Some(&map), 100, &Default::default()).unwrap_err().0;
+    let e = events::repr::represent_with(r.as_mut(), Some(&map), 100, &Default::default())
+        .unwrap_err()
+        .0;
     assert!(e.contains("outside the 2x2 rectify map"), "{e}");
 }
 
 #[test]
 fn empty_window_gives_zeros_and_a_warning() {
-    let (s, v, rep) = events::represent(&data("dsec-mini/events/events.h5"), None, 49599302840, 480, 640).unwrap();
+    let (s, v, rep) = events::represent(
+        &data("dsec-mini/events/events.h5"),
+        None,
+        49599302840,
+        480,
+        640,
+    )
+    .unwrap();
     assert!(s.data.iter().all(|&x| x == 0.0) && v.data.iter().all(|&x| x == 0.0));
-    assert!(rep.warnings.iter().any(|w| w.contains("no events before")), "{:?}", rep.warnings);
+    assert!(
+        rep.warnings.iter().any(|w| w.contains("no events before")),
+        "{:?}",
+        rep.warnings
+    );
 }
 
 fn write_h5(p: &Path, sets: &[(&str, h5write::H5Type, Vec<u64>, Vec<u8>)]) {
     let mut f = std::fs::File::create(p).unwrap();
-    f.write_all(&[0u8; h5write::SUPERBLOCK_SIZE as usize]).unwrap();
+    f.write_all(&[0u8; h5write::SUPERBLOCK_SIZE as usize])
+        .unwrap();
     let mut specs = Vec::new();
     let mut addr = h5write::SUPERBLOCK_SIZE;
     for (path, ty, shape, bytes) in sets {
         f.write_all(bytes).unwrap();
-        specs.push(h5write::DatasetSpec { path: path.to_string(), dtype: *ty, shape: shape.clone(), addr });
+        specs.push(h5write::DatasetSpec {
+            path: path.to_string(),
+            dtype: *ty,
+            shape: shape.clone(),
+            addr,
+        });
         addr += bytes.len() as u64;
     }
     h5write::finish(&mut f, &specs).unwrap();
@@ -216,7 +280,14 @@ fn h5_missing_dataset_and_bad_rectify_map() {
     use h5write::H5Type::*;
     let d = tmpdir("h5bad");
     let p = d.join("e.h5");
-    write_h5(&p, &[("events/x", U16, vec![2], vec![0; 4]), ("events/y", U16, vec![2], vec![0; 4]), ("events/t", U32, vec![2], vec![0; 8])]);
+    write_h5(
+        &p,
+        &[
+            ("events/x", U16, vec![2], vec![0; 4]),
+            ("events/y", U16, vec![2], vec![0; 4]),
+            ("events/t", U32, vec![2], vec![0; 8]),
+        ],
+    );
     let e = err_of(&p);
     assert!(e.contains("/events/p is missing"), "{e}");
     // Without ms_to_idx/t_offset it still works, with notes.
@@ -227,7 +298,12 @@ fn h5_missing_dataset_and_bad_rectify_map() {
             ("events/x", U16, vec![2], vec![1, 0, 2, 0]),
             ("events/y", U16, vec![2], vec![0; 4]),
             ("events/p", U8, vec![2], vec![1, 0]),
-            ("events/t", U32, vec![2], [5u32.to_le_bytes(), 9u32.to_le_bytes()].concat()),
+            (
+                "events/t",
+                U32,
+                vec![2],
+                [5u32.to_le_bytes(), 9u32.to_le_bytes()].concat(),
+            ),
         ],
     );
     let mut r = events::open(&p).unwrap();
@@ -241,11 +317,22 @@ fn h5_missing_dataset_and_bad_rectify_map() {
     assert!(e.contains("shape [4, 5, 3]"), "{e}");
     let m2 = d.join("m2.h5");
     write_h5(&m2, &[("other", F32, vec![1], vec![0; 4])]);
-    assert!(events::load_rectify_map(&m2).unwrap_err().0.contains("/rectify_map is missing"));
+    assert!(events::load_rectify_map(&m2)
+        .unwrap_err()
+        .0
+        .contains("/rectify_map is missing"));
     // A map smaller than the sensor.
     let m3 = d.join("m3.h5");
     write_h5(&m3, &[("rectify_map", F32, vec![2, 2, 2], vec![0; 32])]);
-    let e = events::represent(&data("formats/synth_00_a_first20k.evt3.raw"), Some(&m3), 9000, 480, 640).unwrap_err().0;
+    let e = events::represent(
+        &data("formats/synth_00_a_first20k.evt3.raw"),
+        Some(&m3),
+        9000,
+        480,
+        640,
+    )
+    .unwrap_err()
+    .0;
     assert!(e.contains("rectify map is 2x2"), "{e}");
 }
 
@@ -256,9 +343,16 @@ fn bin() -> Command {
 #[test]
 fn cli_info_represent_convert_warp() {
     let d = tmpdir("cli");
-    let o = bin().args(["events", "info"]).arg(data("formats/synth_00_a_first20k.evt3.raw")).output().unwrap();
+    let o = bin()
+        .args(["events", "info"])
+        .arg(data("formats/synth_00_a_first20k.evt3.raw"))
+        .output()
+        .unwrap();
     let s = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && s.contains("events:     20000") && s.contains("640x480"), "{s}");
+    assert!(
+        o.status.success() && s.contains("events:     20000") && s.contains("640x480"),
+        "{s}"
+    );
 
     let out = d.join("r.safetensors");
     let o = bin()
@@ -272,12 +366,21 @@ fn cli_info_represent_convert_warp() {
         .unwrap();
     let s = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(s.contains("[274588, 1074588) -> 794280 kept") && s.contains("[0, 1074588) -> 1067265 kept"), "{s}");
+    assert!(
+        s.contains("[274588, 1074588) -> 794280 kept")
+            && s.contains("[0, 1074588) -> 1067265 kept"),
+        "{s}"
+    );
     let m = bicmp::tensor::read_safetensors(&out).unwrap();
     assert_eq!(m["output.event_stack"].shape, vec![1, 1, 480, 640, 1, 10]);
     assert_eq!(m["output.event_voxel"].shape, vec![1, 5, 480, 640]);
 
-    let o = bin().args(["events", "convert"]).arg(data("formats/synth_00_a_first20k.dat")).arg(d.join("c.npz")).output().unwrap();
+    let o = bin()
+        .args(["events", "convert"])
+        .arg(data("formats/synth_00_a_first20k.dat"))
+        .arg(d.join("c.npz"))
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(sha(&all(&d.join("c.npz")).0, 0), SUB_SHA);
 
@@ -296,7 +399,14 @@ fn cli_info_represent_convert_warp() {
     let b = bicmp::io::frames::load_frame(&data("dsec-mini/images/warp_left/000002.png")).unwrap();
     assert!(a == b);
 
-    let o = bin().args(["events", "info"]).arg(d.join("missing.raw")).output().unwrap();
+    let o = bin()
+        .args(["events", "info"])
+        .arg(d.join("missing.raw"))
+        .output()
+        .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.starts_with("error: ") && e.lines().count() == 1, "{e}");
+    assert!(
+        !o.status.success() && e.starts_with("error: ") && e.lines().count() == 1,
+        "{e}"
+    );
 }

@@ -18,11 +18,19 @@ struct Expect {
     sha: &'static str,
 }
 
-const FIRST3: [(i64, u16, u16, u8); 3] = [(2781, 478, 300, 1), (2786, 491, 308, 0), (2787, 347, 433, 0)];
+const FIRST3: [(i64, u16, u16, u8); 3] = [
+    (2781, 478, 300, 1),
+    (2786, 491, 308, 0),
+    (2787, 347, 433, 0),
+];
 const SUB: Expect = Expect {
     n: 20000,
     first3: FIRST3,
-    last3: [(8313, 326, 344, 0), (8313, 171, 347, 1), (8313, 165, 402, 1)],
+    last3: [
+        (8313, 326, 344, 0),
+        (8313, 171, 347, 1),
+        (8313, 165, 402, 1),
+    ],
     n_on: 9902,
     sum_t: 121138656,
     sum_x: 7210381,
@@ -32,7 +40,11 @@ const SUB: Expect = Expect {
 const FULL: Expect = Expect {
     n: 1096221,
     first3: FIRST3,
-    last3: [(206316, 397, 257, 1), (206316, 492, 319, 0), (206316, 320, 350, 1)],
+    last3: [
+        (206316, 397, 257, 1),
+        (206316, 492, 319, 0),
+        (206316, 320, 350, 1),
+    ],
     n_on: 552731,
     sum_t: 115322408584,
     sum_x: 373838399,
@@ -48,10 +60,26 @@ fn check(ev: &Events, e: &Expect, t_shift: i64, what: &str) {
     let n = ev.len();
     assert_eq!([at(0), at(1), at(2)], e.first3, "{what}: first3");
     assert_eq!([at(n - 3), at(n - 2), at(n - 1)], e.last3, "{what}: last3");
-    assert_eq!(ev.p.iter().filter(|&&p| p == 1).count() as u64, e.n_on, "{what}: n_on");
-    assert_eq!(ev.t.iter().map(|&t| t - t_shift).sum::<i64>(), e.sum_t, "{what}: sum_t");
-    assert_eq!(ev.x.iter().map(|&x| x as u64).sum::<u64>(), e.sum_x, "{what}: sum_x");
-    assert_eq!(ev.y.iter().map(|&y| y as u64).sum::<u64>(), e.sum_y, "{what}: sum_y");
+    assert_eq!(
+        ev.p.iter().filter(|&&p| p == 1).count() as u64,
+        e.n_on,
+        "{what}: n_on"
+    );
+    assert_eq!(
+        ev.t.iter().map(|&t| t - t_shift).sum::<i64>(),
+        e.sum_t,
+        "{what}: sum_t"
+    );
+    assert_eq!(
+        ev.x.iter().map(|&x| x as u64).sum::<u64>(),
+        e.sum_x,
+        "{what}: sum_x"
+    );
+    assert_eq!(
+        ev.y.iter().map(|&y| y as u64).sum::<u64>(),
+        e.sum_y,
+        "{what}: sum_y"
+    );
 }
 
 fn read(path: &std::path::Path) -> (Events, Box<dyn EventReader>) {
@@ -86,7 +114,11 @@ fn every_format_file_decodes_exactly() {
         check(&ev, &SUB, off, f);
         assert_eq!(sha(&ev, off), SUB.sha, "{f}: sha256");
         if f.contains(".raw") || f.contains(".dat") || f.contains("e2vid") {
-            assert_eq!((r.info().width, r.info().height), (Some(640), Some(480)), "{f}");
+            assert_eq!(
+                (r.info().width, r.info().height),
+                (Some(640), Some(480)),
+                "{f}"
+            );
         }
     }
 }
@@ -95,7 +127,10 @@ fn every_format_file_decodes_exactly() {
 fn evt3_wrap24_counts_the_wrap() {
     let (ev, _) = read(&data("formats/synth_00_a_first20k_wrap24.evt3.raw"));
     check(&ev, &SUB, WRAP_SHIFT, "wrap24");
-    assert_eq!(sha(&ev, 0), "aad3cb59bf37b60f76d6efedf3fa33be9ecdd8cc4f705beeba2d52c7fe8a9a60");
+    assert_eq!(
+        sha(&ev, 0),
+        "aad3cb59bf37b60f76d6efedf3fa33be9ecdd8cc4f705beeba2d52c7fe8a9a60"
+    );
     assert_eq!(ev.t[0], 16773844);
 }
 
@@ -134,7 +169,15 @@ fn dsec_windows_match_the_official_slicer() {
     assert_eq!(map.get(500, 100), (510.0554504394531, 95.49889373779297));
     // (T, N, start, n, n_eff, t_first, t_last) from the README table.
     let cases = [
-        (49599402840i64, 800_000usize, 0u64, 533489u64, 530090usize, 2781i64, 102316i64),
+        (
+            49599402840i64,
+            800_000usize,
+            0u64,
+            533489u64,
+            530090usize,
+            2781i64,
+            102316i64,
+        ),
         (49599402840, 5_000_000, 0, 533489, 530090, 2781, 102316),
         (49599502840, 800_000, 274588, 800000, 794280, 54856, 202316),
         (49599502840, 5_000_000, 0, 1074588, 1067265, 2781, 202316),
@@ -142,12 +185,19 @@ fn dsec_windows_match_the_official_slicer() {
     for (t, n, start, len, n_eff, tf, tl) in cases {
         let (ev, w) = r.window_before(t, n).unwrap();
         assert_eq!((w.start, w.len()), (start, len), "T={t} N={n}");
-        assert_eq!((ev.t[0] - T_OFFSET, ev.t[ev.len() - 1] - T_OFFSET), (tf, tl));
+        assert_eq!(
+            (ev.t[0] - T_OFFSET, ev.t[ev.len() - 1] - T_OFFSET),
+            (tf, tl)
+        );
         let rect = events::rectify(&ev, &map, 480, 640).unwrap();
         assert_eq!(rect.len(), n_eff, "T={t} N={n}");
     }
     // Image timestamps: events with t < T.
-    for (t, count) in [(49599302840i64, 0u64), (49599352840, 260815), (49599452840, 804624)] {
+    for (t, count) in [
+        (49599302840i64, 0u64),
+        (49599352840, 260815),
+        (49599452840, 804624),
+    ] {
         assert_eq!(r.window_before(t, 10).unwrap().1.end, count);
     }
     // Before the first event and after the last.
@@ -166,7 +216,11 @@ impl hdf5_reader::Storage for Counting {
     fn len(&self) -> u64 {
         self.inner.len()
     }
-    fn read_range(&self, offset: u64, len: usize) -> hdf5_reader::error::Result<hdf5_reader::StorageBuffer> {
+    fn read_range(
+        &self,
+        offset: u64,
+        len: usize,
+    ) -> hdf5_reader::error::Result<hdf5_reader::StorageBuffer> {
         self.bytes.fetch_add(len as u64, Ordering::Relaxed);
         self.inner.read_range(offset, len)
     }
@@ -177,7 +231,10 @@ fn partial_dsec_reads_touch_only_needed_chunks() {
     let path = data("dsec-mini/events/events.h5");
     let size = std::fs::metadata(&path).unwrap().len();
     let bytes = Arc::new(AtomicU64::new(0));
-    let st = Counting { inner: hdf5_reader::FileStorage::open(&path).unwrap(), bytes: bytes.clone() };
+    let st = Counting {
+        inner: hdf5_reader::FileStorage::open(&path).unwrap(),
+        bytes: bytes.clone(),
+    };
     let f = dsec::open_h5_storage(Arc::new(st), "events.h5").unwrap();
     let mut r = dsec::DsecReader::from_file(f, &path).unwrap();
     let opened = bytes.load(Ordering::Relaxed);
@@ -187,13 +244,17 @@ fn partial_dsec_reads_touch_only_needed_chunks() {
     let used = bytes.load(Ordering::Relaxed) - opened;
     // 1000 events span at most 2 chunks of each of x, y, p, t (1-5 KB each compressed),
     // plus the B-tree nodes and the chunks the binary search probes: a few % of the file.
-    assert!(used < size / 20, "window read {used} bytes of a {size}-byte file");
+    assert!(
+        used < size / 20,
+        "window read {used} bytes of a {size}-byte file"
+    );
     eprintln!("window of 1000 events read {used} of {size} bytes (open: {opened})");
     assert!(opened < size / 4, "opening read {opened} bytes");
 }
 
 fn case1_map() -> dsec::RectifyMap {
-    if let Some(p) = shared("reference/case1_dsec/test/synthetic_00_a/events/right/rectify_map.h5") {
+    if let Some(p) = shared("reference/case1_dsec/test/synthetic_00_a/events/right/rectify_map.h5")
+    {
         return dsec::load_rectify_map(&p).unwrap();
     }
     // Rebuild the formula map of reference/manifest.json (float64 -> float32) and prove it
@@ -209,7 +270,11 @@ fn case1_map() -> dsec::RectifyMap {
             data.push(yr as f32);
         }
     }
-    dsec::RectifyMap { width: 640, height: 480, data }
+    dsec::RectifyMap {
+        width: 640,
+        height: 480,
+        data,
+    }
 }
 
 fn expected_case1() -> serde_json::Value {
@@ -219,7 +284,10 @@ fn expected_case1() -> serde_json::Value {
 #[test]
 fn case1_rectify_map_formula_is_exact() {
     let m = case1_map();
-    let want = expected_case1()["rectify_map_sha256"].as_str().unwrap().to_string();
+    let want = expected_case1()["rectify_map_sha256"]
+        .as_str()
+        .unwrap()
+        .to_string();
     assert_eq!(sha_bytes(&f32_bytes(&m.data)), want);
 }
 
@@ -228,7 +296,16 @@ fn case1_representations_are_bit_exact() {
     let exp = expected_case1();
     let t_end = exp["t_end"].as_i64().unwrap();
     let csv = std::fs::read_to_string(data("case1/synthetic_00_a.csv")).unwrap();
-    let row: i64 = csv.lines().nth(1).unwrap().split(',').next().unwrap().trim().parse().unwrap();
+    let row: i64 = csv
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .next()
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
     assert_eq!(row, t_end);
     let map = case1_map();
     let mut r = events::open(&data("case1/events.h5")).unwrap();
@@ -236,20 +313,48 @@ fn case1_representations_are_bit_exact() {
         events::repr::represent_with(r.as_mut(), Some(&map), t_end, &Default::default()).unwrap();
     let sw = rep.stack_window.unwrap();
     let vw = rep.voxel_window.unwrap();
-    assert_eq!([sw.start, sw.end], [exp["select_stack"][0].as_u64().unwrap(), exp["select_stack"][1].as_u64().unwrap()]);
-    assert_eq!([vw.start, vw.end], [exp["select_voxel"][0].as_u64().unwrap(), exp["select_voxel"][1].as_u64().unwrap()]);
+    assert_eq!(
+        [sw.start, sw.end],
+        [
+            exp["select_stack"][0].as_u64().unwrap(),
+            exp["select_stack"][1].as_u64().unwrap()
+        ]
+    );
+    assert_eq!(
+        [vw.start, vw.end],
+        [
+            exp["select_voxel"][0].as_u64().unwrap(),
+            exp["select_voxel"][1].as_u64().unwrap()
+        ]
+    );
     assert_eq!((rep.stack_kept, rep.voxel_kept), (4910541, 787995));
     assert_eq!(stack.shape, vec![1, 1, 480, 640, 1, 10]);
     assert_eq!(voxel.shape, vec![1, 5, 480, 640]);
     for (k, s) in exp["voxel_samples"].as_array().unwrap().iter().enumerate() {
-        let (i, v) = (s[0].as_u64().unwrap() as usize, s[1].as_f64().unwrap() as f32);
-        assert_eq!(voxel.data[i].to_bits(), v.to_bits(), "voxel sample {k} at {i}");
+        let (i, v) = (
+            s[0].as_u64().unwrap() as usize,
+            s[1].as_f64().unwrap() as f32,
+        );
+        assert_eq!(
+            voxel.data[i].to_bits(),
+            v.to_bits(),
+            "voxel sample {k} at {i}"
+        );
     }
     for s in exp["stack_samples"].as_array().unwrap() {
-        assert_eq!(stack.data[s[0].as_u64().unwrap() as usize], s[1].as_f64().unwrap() as f32);
+        assert_eq!(
+            stack.data[s[0].as_u64().unwrap() as usize],
+            s[1].as_f64().unwrap() as f32
+        );
     }
-    assert_eq!(sha_bytes(&f32_bytes(&stack.data)), exp["event_stack_sha256"].as_str().unwrap());
-    assert_eq!(sha_bytes(&f32_bytes(&voxel.data)), exp["event_voxel_sha256"].as_str().unwrap());
+    assert_eq!(
+        sha_bytes(&f32_bytes(&stack.data)),
+        exp["event_stack_sha256"].as_str().unwrap()
+    );
+    assert_eq!(
+        sha_bytes(&f32_bytes(&voxel.data)),
+        exp["event_voxel_sha256"].as_str().unwrap()
+    );
 }
 
 #[test]
@@ -262,9 +367,14 @@ fn case1_against_reference_tensors_when_present() {
     let t_end = refm["events.t_end"].to_i64().unwrap()[0];
     let map = case1_map();
     let mut r = events::open(&data("case1/events.h5")).unwrap();
-    let (stack, voxel, _) = events::repr::represent_with(r.as_mut(), Some(&map), t_end, &Default::default()).unwrap();
+    let (stack, voxel, _) =
+        events::repr::represent_with(r.as_mut(), Some(&map), t_end, &Default::default()).unwrap();
     let rs = refm["output.event_stack"].to_f32();
     let rv = refm["output.event_voxel"].to_f32();
     assert_eq!(stack.data, rs.data);
-    assert!(voxel.data.iter().zip(&rv.data).all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert!(voxel
+        .data
+        .iter()
+        .zip(&rv.data)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
 }

@@ -7,7 +7,11 @@ use common::*;
 const H_README: [[f64; 3]; 3] = [
     [2.0254412949053053, 0.01075418352725958, 96.9285626863608],
     [-0.04432721992971469, 2.0514952553542307, 70.71522404106662],
-    [-4.479866719738393e-05, -1.2475296383916948e-05, 1.0169904987204508],
+    [
+        -4.479866719738393e-05,
+        -1.2475296383916948e-05,
+        1.0169904987204508,
+    ],
 ];
 
 fn cal() -> calib::Calibration {
@@ -18,8 +22,14 @@ fn cal() -> calib::Calibration {
 fn calibration_values() {
     let c = cal();
     let r0 = c.cam_rect0();
-    assert_eq!((r0.fx, r0.fy, r0.cx, r0.cy, r0.width, r0.height), (560.0, 560.0, 320.0, 240.0, 640, 480));
-    assert_eq!((c.cam_rect[1].fx, c.cam_rect[1].cx, c.cam_rect[1].width), (1152.7, 718.9, 1440));
+    assert_eq!(
+        (r0.fx, r0.fy, r0.cx, r0.cy, r0.width, r0.height),
+        (560.0, 560.0, 320.0, 240.0, 640, 480)
+    );
+    assert_eq!(
+        (c.cam_rect[1].fx, c.cam_rect[1].cx, c.cam_rect[1].width),
+        (1152.7, 718.9, 1440)
+    );
     let q = c.q_03();
     assert_eq!(q[0], [1.0, 0.0, 0.0, -320.0]);
     assert_eq!(q[2], [0.0, 0.0, 0.0, 560.0]);
@@ -38,7 +48,10 @@ fn h_left_matches_the_official_formula() {
             // last bits; the third column sums pixel-sized terms (|cx·m| ~ 10^3), so its
             // rounding is ~10^3 · 2^-52 per operation. The warp test below is the exact check.
             let scale = if j == 2 { 1e3 } else { 1.0 };
-            assert!((a - b).abs() <= 16.0 * f64::EPSILON * scale, "H[{i}][{j}] = {a:e}, README {b:e}");
+            assert!(
+                (a - b).abs() <= 16.0 * f64::EPSILON * scale,
+                "H[{i}][{j}] = {a:e}, README {b:e}"
+            );
         }
     }
 }
@@ -48,9 +61,16 @@ fn check_warp(src: &std::path::Path, want: &std::path::Path) {
     let f = frames::load_frame(src).unwrap();
     let out = frames::warp_frame(&f, &c.h_left().unwrap(), 640, 480);
     let want = frames::load_frame(want).unwrap();
-    let (frames::Frame::Rgb8(a), frames::Frame::Rgb8(b)) = (&out, &want) else { panic!("8-bit expected") };
+    let (frames::Frame::Rgb8(a), frames::Frame::Rgb8(b)) = (&out, &want) else {
+        panic!("8-bit expected")
+    };
     assert_eq!((a.width, a.height), (b.width, b.height));
-    let diff = a.data.chunks(3).zip(b.data.chunks(3)).filter(|(x, y)| x != y).count();
+    let diff = a
+        .data
+        .chunks(3)
+        .zip(b.data.chunks(3))
+        .filter(|(x, y)| x != y)
+        .count();
     assert_eq!(diff, 0, "{} pixels differ from {}", diff, want_name(b));
 }
 
@@ -60,12 +80,16 @@ fn want_name(_: &frames::Image<u8>) -> &'static str {
 
 #[test]
 fn warp_reproduces_warp_left_000002() {
-    check_warp(&data("dsec-mini/images/rectified/000002.png"), &data("dsec-mini/images/warp_left/000002.png"));
+    check_warp(
+        &data("dsec-mini/images/rectified/000002.png"),
+        &data("dsec-mini/images/warp_left/000002.png"),
+    );
 }
 
 #[test]
 fn warp_reproduces_warp_left_000004_from_shared() {
-    let Some(src) = shared("fixtures/dsec-mini/test/synth_00_a/images/left/rectified/000004.png") else {
+    let Some(src) = shared("fixtures/dsec-mini/test/synth_00_a/images/left/rectified/000004.png")
+    else {
         eprintln!("SKIP warp_reproduces_warp_left_000004_from_shared: fixtures not found (set BICMP_SHARED)");
         return;
     };
@@ -77,7 +101,9 @@ fn frame_tensor_is_bgr_scaled() {
     let p = data("dsec-mini/images/warp_left/000002.png");
     let t = frames::load_frame_bgr(&p).unwrap();
     assert_eq!(t.shape, vec![1, 3, 480, 640]);
-    let frames::Frame::Rgb8(img) = frames::load_frame(&p).unwrap() else { panic!() };
+    let frames::Frame::Rgb8(img) = frames::load_frame(&p).unwrap() else {
+        panic!()
+    };
     let plane = 480 * 640;
     for pix in [0usize, 12345, plane - 1] {
         for c in 0..3 {
@@ -91,7 +117,11 @@ fn frame_tensor_is_bgr_scaled() {
 #[test]
 fn sixteen_bit_frames_keep_their_depth() {
     let d = tmpdir("png16");
-    let img = frames::Image { width: 2, height: 1, data: vec![0u16, 1000, 65535, 257, 2, 3] };
+    let img = frames::Image {
+        width: 2,
+        height: 1,
+        data: vec![0u16, 1000, 65535, 257, 2, 3],
+    };
     let p = d.join("a.png");
     frames::save_png(&p, &frames::Frame::Rgb16(img.clone())).unwrap();
     assert_eq!(frames::load_frame(&p).unwrap(), frames::Frame::Rgb16(img));

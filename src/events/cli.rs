@@ -126,7 +126,16 @@ fn info(a: InfoArgs) -> Result<()> {
         }
     }
     match (i.width, i.height) {
-        (Some(w), Some(h)) => println!("resolution: {w}x{h} (declared)"),
+        (Some(w), Some(h)) => {
+            println!(
+                "resolution: {w}x{h} ({})",
+                if i.geometry_assumed {
+                    "assumed: the header declares none"
+                } else {
+                    "declared"
+                }
+            )
+        }
         _ => {
             if let (Some(x), Some(y)) = (s.x_max, s.y_max) {
                 println!("resolution: not declared; coordinates span x 0..{x}, y 0..{y}");

@@ -301,28 +301,73 @@ impl DsecReader {
             return Ok(Events::default());
         }
         let off = self.info.t_offset;
-        let t: Vec<i64> = self
-            .t
-            .read(a, b, &self.name)?
-            .into_iter()
-            .map(|v| v + off)
-            .collect();
+        let name = &self.name;
+        let sel = SliceInfo {
+            selections: vec![SliceInfoElem::Slice {
+                start: a,
+                end: b,
+                step: 1,
+            }],
+        };
+        let t: Vec<i64> = if self.t.ty == IntType::U32 {
+            let v = self
+                .t
+                .ds
+                .read_slice::<u32>(&sel)
+                .map_err(|e| h5err(name, &format!("/events/t[{a}..{b}]"), e))?;
+            v.iter().map(|&v| v as i64 + off).collect()
+        } else {
+            self.t
+                .read(a, b, name)?
+                .into_iter()
+                .map(|v| v + off)
+                .collect()
+        };
         let conv = |c: &Col, what: &str| -> Result<Vec<u16>> {
-            c.read(a, b, &self.name)?
+            if c.ty == IntType::U16 {
+                let v =
+                    c.ds.read_slice::<u16>(&sel)
+                        .map_err(|e| h5err(name, &format!("{}[{a}..{b}]", c.what), e))?;
+                return Ok(v.into_raw_vec_and_offset().0);
+            }
+            c.read(a, b, name)?
                 .into_iter()
                 .enumerate()
-                .map(|(i, v)| super::coord(v, what, a + i as u64, &self.name))
+                .map(|(i, v)| super::coord(v, what, a + i as u64, name))
                 .collect()
         };
         let x = conv(&self.x, "x")?;
         let y = conv(&self.y, "y")?;
-        let p = self
-            .p
-            .read(a, b, &self.name)?
-            .into_iter()
-            .enumerate()
-            .map(|(i, v)| super::polarity(v, a + i as u64, &self.name))
-            .collect::<Result<Vec<u8>>>()?;
+        let p: Vec<u8> = if self.p.ty == IntType::U8 {
+            let v = self
+                .p
+                .ds
+                .read_slice::<u8>(&sel)
+                .map_err(|e| h5err(name, &format!("/events/p[{a}..{b}]"), e))?;
+            let v = v.into_raw_vec_and_offset().0;
+            if let Some(i) = v.iter().position(|&p| p > 1) {
+                bail!(
+                    "{name}: event {} has polarity {} (expected 0/1)",
+                    a + i as u64,
+                    v[i]
+                );
+            }
+            v
+        } else {
+            self.p
+                .read(a, b, name)?
+                .into_iter()
+                .enumerate()
+                .map(|(i, v)| super::polarity(v, a + i as u64, name))
+                .collect::<Result<Vec<u8>>>()?
+        };
+        if t.len() != (b - a) as usize
+            || x.len() != t.len()
+            || y.len() != t.len()
+            || p.len() != t.len()
+        {
+            bail!("{name}: reading events {a}..{b} returned columns of different lengths");
+        }
         Ok(Events { t, x, y, p })
     }
 

@@ -161,6 +161,8 @@ pub struct EventFileInfo {
     /// Sensor size declared by the file (EVT/DAT headers, E2VID line), if any.
     pub width: Option<u32>,
     pub height: Option<u32>,
+    /// The size above is a default or caller-given, not read from the file.
+    pub geometry_assumed: bool,
     /// Exact event count when the format stores it.
     pub count: Option<u64>,
     /// First and last timestamps (file time base) when known without a scan.
@@ -179,6 +181,7 @@ impl EventFileInfo {
             format,
             width: None,
             height: None,
+            geometry_assumed: false,
             count: None,
             t_first: None,
             t_last: None,

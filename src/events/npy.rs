@@ -352,7 +352,6 @@ fn time_us(v: f64, float_seconds: bool) -> i64 {
 struct Layout {
     /// (type, byte offset inside the record or column start, stride)
     cols: [(NumTy, u64, u64); 4], // t, x, y, p
-    t_seconds: bool,
 }
 
 /// `.npy` reader (random access).
@@ -407,10 +406,9 @@ impl NpyReader {
                         bail!("{name}: field '{k}' is a float (expected integers)");
                     }
                 }
-                let t_seconds = cols[0].0.is_float();
                 (
                     Format::NpyEventCd,
-                    Layout { cols, t_seconds },
+                    Layout { cols },
                     h.shape[0],
                     h.shape[0].checked_mul(*rec as u64),
                 )
@@ -430,15 +428,7 @@ impl NpyReader {
                     }
                 };
                 let cols = [col(2), col(0), col(1), col(3)];
-                (
-                    Format::NpyXytp,
-                    Layout {
-                        cols,
-                        t_seconds: ty.is_float(),
-                    },
-                    n,
-                    n.checked_mul(4 * es),
-                )
+                (Format::NpyXytp, Layout { cols }, n, n.checked_mul(4 * es))
             }
         };
         let bytes = bytes.ok_or_else(|| err!("{name}: .npy shape too large"))?;

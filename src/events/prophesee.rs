@@ -253,7 +253,7 @@ impl RawReader {
     }
 
     fn decode_evt3(&mut self, words: &[u8], out: &mut Events) -> Result<()> {
-        for (wi, w) in words.chunks_exact(2).enumerate() {
+        for w in words.chunks_exact(2) {
             let w = u16::from_le_bytes([w[0], w[1]]);
             let ty = w >> 12;
             let s = &mut self.s3;
@@ -265,7 +265,6 @@ impl RawReader {
                     if s.have_high {
                         let t = ((s.wraps << 24) | (s.high << 12) | s.low) as i64;
                         let y = s.y;
-                        self.pos_hint(wi * 2);
                         self.check(x, y)?;
                         out.push(t, x, y, p);
                         self.emitted += 1;
@@ -289,7 +288,6 @@ impl RawReader {
                         for b in 0..bits {
                             if mask >> b & 1 == 1 {
                                 let x = base.wrapping_add(b);
-                                self.pos_hint(wi * 2);
                                 self.check(x, y)?;
                                 out.push(t, x, y, p);
                                 self.emitted += 1;
@@ -316,7 +314,7 @@ impl RawReader {
     }
 
     fn decode_evt2(&mut self, words: &[u8], out: &mut Events) -> Result<()> {
-        for (wi, w) in words.chunks_exact(4).enumerate() {
+        for w in words.chunks_exact(4) {
             let w = u32::from_le_bytes([w[0], w[1], w[2], w[3]]);
             let ty = w >> 28;
             match ty {
@@ -327,7 +325,6 @@ impl RawReader {
                             | ((w >> 22) & 0x3F) as u64) as i64;
                         let x = ((w >> 11) & 0x7FF) as u16;
                         let y = (w & 0x7FF) as u16;
-                        self.pos_hint(wi * 4);
                         self.check(x, y)?;
                         out.push(t, x, y, ty as u8);
                         self.emitted += 1;
@@ -348,8 +345,6 @@ impl RawReader {
         }
         Ok(())
     }
-
-    fn pos_hint(&mut self, _off: usize) {}
 }
 
 impl EventReader for RawReader {

@@ -55,13 +55,27 @@ fn inside(x: f32, y: f32, h: usize, w: usize) -> bool {
 /// Rectify through `map` and drop events landing outside `[0, w) x [0, h)`. A raw
 /// coordinate outside the map is an error.
 pub fn rectify(ev: &Events, map: &RectifyMap, h: usize, w: usize) -> Result<RectifiedEvents> {
+    rectify_range(ev, 0..ev.len(), map, h, w).map(|r| r.0)
+}
+
+/// [`rectify`] of `ev[range]`, also returning the kept events' indices relative to
+/// `range.start`.
+pub fn rectify_range(
+    ev: &Events,
+    range: std::ops::Range<usize>,
+    map: &RectifyMap,
+    h: usize,
+    w: usize,
+) -> Result<(RectifiedEvents, Vec<u32>)> {
+    let n = range.len();
     let mut out = RectifiedEvents {
-        t: Vec::with_capacity(ev.len()),
-        x: Vec::with_capacity(ev.len()),
-        y: Vec::with_capacity(ev.len()),
-        p: Vec::with_capacity(ev.len()),
+        t: Vec::with_capacity(n),
+        x: Vec::with_capacity(n),
+        y: Vec::with_capacity(n),
+        p: Vec::with_capacity(n),
     };
-    for i in 0..ev.len() {
+    let mut src = Vec::with_capacity(n);
+    for (j, i) in range.clone().enumerate() {
         let (x, y) = (ev.x[i] as usize, ev.y[i] as usize);
         if x >= map.width || y >= map.height {
             bail!(
@@ -76,24 +90,37 @@ pub fn rectify(ev: &Events, map: &RectifyMap, h: usize, w: usize) -> Result<Rect
             out.x.push(xr);
             out.y.push(yr);
             out.p.push(ev.p[i]);
+            src.push(j as u32);
         }
     }
-    Ok(out)
+    Ok((out, src))
 }
 
 /// Raw coordinates as floats, dropping events outside `[0, w) x [0, h)`.
 pub fn unrectified(ev: &Events, h: usize, w: usize) -> RectifiedEvents {
+    unrectified_range(ev, 0..ev.len(), h, w).0
+}
+
+/// [`unrectified`] of `ev[range]` with the kept indices relative to `range.start`.
+pub fn unrectified_range(
+    ev: &Events,
+    range: std::ops::Range<usize>,
+    h: usize,
+    w: usize,
+) -> (RectifiedEvents, Vec<u32>) {
     let mut out = RectifiedEvents::default();
-    for i in 0..ev.len() {
+    let mut src = Vec::new();
+    for (j, i) in range.enumerate() {
         let (x, y) = (ev.x[i] as f32, ev.y[i] as f32);
         if inside(x, y, h, w) {
             out.t.push(ev.t[i]);
             out.x.push(x);
             out.y.push(y);
             out.p.push(ev.p[i]);
+            src.push(j as u32);
         }
     }
-    out
+    (out, src)
 }
 
 /// Level start offsets `s_0..s_9` for `n` events.
@@ -401,12 +428,11 @@ pub fn represent_with(
         .map_err(|e| e.context("reading the event window"))?;
     rep.read_time = t_read.elapsed();
     let t_rep = Instant::now();
-    let take = |n: usize| -> (Events, WindowInfo) {
+    // Rectify the larger window once; the smaller window's survivors are a tail of it.
+    let win_of = |n: usize| {
         let k = ev.len().saturating_sub(n);
-        let mut sub = Events::with_capacity(ev.len() - k);
-        sub.extend_range(&ev, k..ev.len());
         (
-            sub,
+            k,
             WindowInfo {
                 t_end: win.t_end,
                 start: win.start + k as u64,
@@ -414,26 +440,36 @@ pub fn represent_with(
             },
         )
     };
-    let prep = |e: &Events| -> Result<(RectifiedEvents, usize)> {
-        match map {
-            Some(m) => rectify(e, m, h, w)
-                .map(|r| (r, 0))
-                .map_err(|e| e.context(&name)),
-            None => {
-                let r = unrectified(e, h, w);
-                let dropped = e.len() - r.len();
-                Ok((r, dropped))
-            }
+    let (ks, swin) = win_of(o.stack_events);
+    let (kv, vwin) = win_of(o.voxel_events);
+    let k0 = ks.min(kv);
+    let (all, src) = match map {
+        Some(m) => rectify_range(&ev, k0..ev.len(), m, h, w).map_err(|e| e.context(&name))?,
+        None => unrectified_range(&ev, k0..ev.len(), h, w),
+    };
+    // src[j] = raw index (relative to k0) of rectified event j, increasing.
+    let tail = |k: usize| -> RectifiedEvents {
+        let from = src.partition_point(|&r| (r as usize) < k - k0);
+        RectifiedEvents {
+            t: all.t[from..].to_vec(),
+            x: all.x[from..].to_vec(),
+            y: all.y[from..].to_vec(),
+            p: all.p[from..].to_vec(),
         }
     };
-    let (sev, swin) = take(o.stack_events);
-    let (vev, vwin) = take(o.voxel_events);
-    let (srect, sdrop) = prep(&sev)?;
-    let (vrect, _) = prep(&vev)?;
-    if sdrop > 0 {
+    let s_tail = (ks != k0).then(|| tail(ks));
+    let v_tail = (kv != k0).then(|| tail(kv));
+    let (srect, vrect) = match (s_tail, v_tail) {
+        (None, Some(v)) => (all, v),
+        (Some(s), None) => (s, all),
+        (Some(s), Some(v)) => (s, v),
+        (None, None) => (all.clone(), all),
+    };
+    let sdrop = (ev.len() - ks) - srect.len();
+    if sdrop > 0 && map.is_none() {
         rep.warnings.push(format!(
             "{sdrop} of {} events lie outside the {w}x{h} frame and were dropped (no rectify map given)",
-            sev.len()
+            ev.len() - ks
         ));
     }
     if ev.is_empty() {

@@ -28,7 +28,11 @@ pub struct Intrinsics {
 impl Intrinsics {
     /// `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
     pub fn k(&self) -> Mat3 {
-        [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
+        [
+            [self.fx, 0.0, self.cx],
+            [0.0, self.fy, self.cy],
+            [0.0, 0.0, 1.0],
+        ]
     }
 }
 
@@ -69,23 +73,34 @@ fn num(v: &Yaml) -> Option<f64> {
 fn vector(y: &Yaml, path: &[&str], n: usize, name: &str) -> Result<Vec<f64>> {
     let v = get(y, path, name)?;
     let key = path.join(".");
-    let arr = v.as_vec().with_context(|| format!("{name}: {key} is not a list"))?;
+    let arr = v
+        .as_vec()
+        .with_context(|| format!("{name}: {key} is not a list"))?;
     if arr.len() != n {
         bail!("{name}: {key} has {} values, expected {n}", arr.len());
     }
-    arr.iter().map(|e| num(e).with_context(|| format!("{name}: {key} holds a non-number ({e:?})"))).collect()
+    arr.iter()
+        .map(|e| num(e).with_context(|| format!("{name}: {key} holds a non-number ({e:?})")))
+        .collect()
 }
 
 fn matrix<const N: usize>(y: &Yaml, path: &[&str], name: &str) -> Result<[[f64; N]; N]> {
     let v = get(y, path, name)?;
     let key = path.join(".");
-    let rows = v.as_vec().with_context(|| format!("{name}: {key} is not a list of rows"))?;
+    let rows = v
+        .as_vec()
+        .with_context(|| format!("{name}: {key} is not a list of rows"))?;
     if rows.len() != N {
-        bail!("{name}: {key} has {} rows, expected a {N}x{N} matrix", rows.len());
+        bail!(
+            "{name}: {key} has {} rows, expected a {N}x{N} matrix",
+            rows.len()
+        );
     }
     let mut m = [[0.0; N]; N];
     for (i, r) in rows.iter().enumerate() {
-        let r = r.as_vec().with_context(|| format!("{name}: {key} row {i} is not a list"))?;
+        let r = r
+            .as_vec()
+            .with_context(|| format!("{name}: {key} row {i} is not a list"))?;
         if r.len() != N {
             bail!("{name}: {key} row {i} has {} values, expected {N}", r.len());
         }
@@ -99,19 +114,31 @@ fn matrix<const N: usize>(y: &Yaml, path: &[&str], name: &str) -> Result<[[f64; 
 fn intrinsics(y: &Yaml, cam: &str, name: &str) -> Result<Intrinsics> {
     let k = vector(y, &["intrinsics", cam, "camera_matrix"], 4, name)?;
     let r = vector(y, &["intrinsics", cam, "resolution"], 2, name)?;
-    if r.iter().any(|&v| v < 1.0 || v.fract() != 0.0 || v > 65536.0) {
+    if r.iter()
+        .any(|&v| v < 1.0 || v.fract() != 0.0 || v > 65536.0)
+    {
         bail!("{name}: intrinsics.{cam}.resolution {r:?} is not a positive integer size");
     }
     if k[0] == 0.0 || k[1] == 0.0 {
         bail!("{name}: intrinsics.{cam}.camera_matrix has a zero focal length");
     }
-    Ok(Intrinsics { fx: k[0], fy: k[1], cx: k[2], cy: k[3], width: r[0] as u32, height: r[1] as u32 })
+    Ok(Intrinsics {
+        fx: k[0],
+        fy: k[1],
+        cx: k[2],
+        cy: k[3],
+        width: r[0] as u32,
+        height: r[1] as u32,
+    })
 }
 
 /// Parse `cam_to_cam.yaml` text (`name` is used in messages).
 pub fn parse_cam_to_cam(text: &str, name: &str) -> Result<Calibration> {
-    let docs = YamlLoader::load_from_str(text).map_err(|e| crate::err!("{name}: not valid YAML: {e}"))?;
-    let y = docs.first().with_context(|| format!("{name}: empty YAML file"))?;
+    let docs =
+        YamlLoader::load_from_str(text).map_err(|e| crate::err!("{name}: not valid YAML: {e}"))?;
+    let y = docs
+        .first()
+        .with_context(|| format!("{name}: empty YAML file"))?;
     let opt4 = |path: &[&str]| -> Result<Option<Mat4>> {
         if get(y, path, name).is_err() {
             return Ok(None);
@@ -166,7 +193,9 @@ pub fn inv3(a: &Mat3) -> Result<Mat3> {
     let mut lu = *a;
     let mut piv = [0usize, 1, 2];
     for k in 0..3 {
-        let p = (k..3).max_by(|&i, &j| lu[i][k].abs().total_cmp(&lu[j][k].abs())).unwrap_or(k);
+        let p = (k..3)
+            .max_by(|&i, &j| lu[i][k].abs().total_cmp(&lu[j][k].abs()))
+            .unwrap_or(k);
         if lu[p][k] == 0.0 {
             bail!("singular 3x3 matrix");
         }
@@ -217,7 +246,10 @@ impl Calibration {
         let m1 = matmul3(&self.cam_rect[1].k(), &self.r_rect[1]);
         let m2 = matmul3(&m1, &r10);
         let m3 = matmul3(&m2, &inv3(&self.r_rect[0]).context("R_rect0 is singular")?);
-        Ok(matmul3(&m3, &inv3(&self.cam_rect[0].k()).context("K_rect0 is singular")?))
+        Ok(matmul3(
+            &m3,
+            &inv3(&self.cam_rect[0].k()).context("K_rect0 is singular")?,
+        ))
     }
 
     /// Q matrix of the event pair (camRect0/camRect3): `[x, y, d, 1] -> [X, Y, Z, W]`.

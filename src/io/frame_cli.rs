@@ -34,7 +34,13 @@ pub fn run(cmd: FrameCmd) -> Result<()> {
             let r0 = cal.cam_rect0();
             let out = frames::warp_frame(&f, &h, r0.width as usize, r0.height as usize);
             frames::save_png(&a.out, &out)?;
-            println!("{} -> {} ({}x{})", a.frame.display(), a.out.display(), r0.width, r0.height);
+            println!(
+                "{} -> {} ({}x{})",
+                a.frame.display(),
+                a.out.display(),
+                r0.width,
+                r0.height
+            );
             Ok(())
         }
     }

@@ -62,12 +62,23 @@ pub fn load_frame(path: &Path) -> Result<Frame> {
     let (w, h) = (img.width() as usize, img.height() as usize);
     Ok(match img {
         D::ImageLuma16(_) | D::ImageLumaA16(_) | D::ImageRgb16(_) | D::ImageRgba16(_) => {
-            Frame::Rgb16(Image { width: w, height: h, data: img.into_rgb16().into_raw() })
+            Frame::Rgb16(Image {
+                width: w,
+                height: h,
+                data: img.into_rgb16().into_raw(),
+            })
         }
         D::ImageLuma8(_) | D::ImageLumaA8(_) | D::ImageRgb8(_) | D::ImageRgba8(_) => {
-            Frame::Rgb8(Image { width: w, height: h, data: img.into_rgb8().into_raw() })
+            Frame::Rgb8(Image {
+                width: w,
+                height: h,
+                data: img.into_rgb8().into_raw(),
+            })
         }
-        other => bail!("{name}: unsupported sample format {:?} (8- or 16-bit PNG expected)", other.color()),
+        other => bail!(
+            "{name}: unsupported sample format {:?} (8- or 16-bit PNG expected)",
+            other.color()
+        ),
     })
 }
 
@@ -85,11 +96,21 @@ pub fn save_png(path: &Path, f: &Frame) -> Result<()> {
     let mut bytes = Vec::new();
     let enc = image::codecs::png::PngEncoder::new(&mut bytes);
     let r = match f {
-        Frame::Rgb8(i) => enc.write_image(&i.data, i.width as u32, i.height as u32, image::ExtendedColorType::Rgb8),
+        Frame::Rgb8(i) => enc.write_image(
+            &i.data,
+            i.width as u32,
+            i.height as u32,
+            image::ExtendedColorType::Rgb8,
+        ),
         Frame::Rgb16(i) => {
             // PNG stores 16-bit samples big-endian; the encoder takes native-endian bytes.
             let raw: Vec<u8> = i.data.iter().flat_map(|v| v.to_ne_bytes()).collect();
-            enc.write_image(&raw, i.width as u32, i.height as u32, image::ExtendedColorType::Rgb16)
+            enc.write_image(
+                &raw,
+                i.width as u32,
+                i.height as u32,
+                image::ExtendedColorType::Rgb16,
+            )
         }
     };
     r.map_err(|e| err!("{}: cannot encode PNG: {e}", path.display()))?;
@@ -113,7 +134,10 @@ pub fn frame_tensor_bgr(f: &Frame) -> Tensor {
         Frame::Rgb8(i) => fill(&|k| i.data[k] as f64 / 255.0),
         Frame::Rgb16(i) => fill(&|k| i.data[k] as f64 / 65535.0),
     }
-    Tensor { shape: vec![1, 3, h, w], data }
+    Tensor {
+        shape: vec![1, 3, h, w],
+        data,
+    }
 }
 
 /// Load a PNG straight into the network's image tensor.
@@ -132,7 +156,9 @@ fn block_width(cols: usize, rows: usize) -> usize {
 /// with OpenCV's float64 arithmetic for a destination `dsize_cols` wide (block layout).
 #[inline]
 pub fn warp_source(h: &Mat3, x: usize, y: usize, bw: usize) -> (i64, i64) {
-    let m = [h[0][0], h[0][1], h[0][2], h[1][0], h[1][1], h[1][2], h[2][0], h[2][1], h[2][2]];
+    let m = [
+        h[0][0], h[0][1], h[0][2], h[1][0], h[1][1], h[1][2], h[2][0], h[2][1], h[2][2],
+    ];
     let xb = (x / bw * bw) as f64;
     let x1 = (x - x / bw * bw) as f64;
     let yf = y as f64;
@@ -153,7 +179,13 @@ pub fn warp_source(h: &Mat3, x: usize, y: usize, bw: usize) -> (i64, i64) {
 /// Nearest-neighbour warp: `dst(x, y) = src(round(H·(x, y, 1)))`, 0 outside the source.
 /// `dsize` is the destination size OpenCV was asked for (its block layout changes the
 /// float rounding); `out_w x out_h` is the top-left crop that is returned.
-pub fn warp_nearest<T: Copy + Default>(src: &Image<T>, h: &Mat3, dsize: (usize, usize), out_w: usize, out_h: usize) -> Image<T> {
+pub fn warp_nearest<T: Copy + Default>(
+    src: &Image<T>,
+    h: &Mat3,
+    dsize: (usize, usize),
+    out_w: usize,
+    out_h: usize,
+) -> Image<T> {
     let bw = block_width(dsize.0, dsize.1);
     let mut data = vec![T::default(); out_w * out_h * 3];
     for y in 0..out_h {
@@ -166,7 +198,11 @@ pub fn warp_nearest<T: Copy + Default>(src: &Image<T>, h: &Mat3, dsize: (usize, 
             }
         }
     }
-    Image { width: out_w, height: out_h, data }
+    Image {
+        width: out_w,
+        height: out_h,
+        data,
+    }
 }
 
 /// Warp a frame like the official cache of `images/warp_left`: destination size = the
@@ -184,7 +220,11 @@ mod tests {
 
     #[test]
     fn identity_warp_and_border() {
-        let src = Image { width: 3, height: 2, data: (0..18u8).collect() };
+        let src = Image {
+            width: 3,
+            height: 2,
+            data: (0..18u8).collect(),
+        };
         let id = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
         assert_eq!(warp_nearest(&src, &id, (3, 2), 3, 2), src);
         let shift = [[1.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
@@ -202,11 +242,22 @@ mod tests {
 
     #[test]
     fn bgr_scaling() {
-        let f = Frame::Rgb8(Image { width: 1, height: 1, data: vec![0, 128, 255] });
+        let f = Frame::Rgb8(Image {
+            width: 1,
+            height: 1,
+            data: vec![0, 128, 255],
+        });
         let t = frame_tensor_bgr(&f);
         assert_eq!(t.shape, vec![1, 3, 1, 1]);
-        assert_eq!(t.data, vec![1.0, (2.0 * (128.0f64 / 255.0) - 1.0) as f32, -1.0]);
-        let f = Frame::Rgb16(Image { width: 1, height: 1, data: vec![0, 0, 65535] });
+        assert_eq!(
+            t.data,
+            vec![1.0, (2.0 * (128.0f64 / 255.0) - 1.0) as f32, -1.0]
+        );
+        let f = Frame::Rgb16(Image {
+            width: 1,
+            height: 1,
+            data: vec![0, 0, 65535],
+        });
         assert_eq!(frame_tensor_bgr(&f).data, vec![1.0, -1.0, -1.0]);
     }
 }

@@ -4,13 +4,18 @@ use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
 pub fn data(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(rel)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(rel)
 }
 
 /// A file under /work/shared (or $BICMP_SHARED), if present.
 pub fn shared(rel: &str) -> Option<PathBuf> {
     let root = std::env::var("BICMP_SHARED").unwrap_or_else(|_| {
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared").to_string_lossy().into_owned()
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../shared")
+            .to_string_lossy()
+            .into_owned()
     });
     for r in [PathBuf::from(&root), PathBuf::from("/work/shared")] {
         let p = r.join(rel);
