@@ -5,10 +5,15 @@
 //! memory plan, CPU and GPU executors), `ops` (one file per op: shape rule, CPU reference,
 //! WGSL dispatch), `model` (the network from named weights), `weights`, `events`, `io`, `eval`.
 
+pub mod bench;
 pub mod error;
+pub mod eval;
+pub mod events;
+pub mod gpu;
+pub mod graph;
 pub mod io;
+pub mod ops;
 pub mod tensor;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;
-pub mod events;

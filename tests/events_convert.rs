@@ -67,8 +67,8 @@ fn dsec_text_output_is_absolute_seconds() {
 fn written_h5_has_dsec_layout_and_windows() {
     let d = tmpdir("h5win");
     let out = d.join("e.h5");
-    convert(&data("dsec-mini/events/events.h5"), &out);
-    let mut a = events::open(&data("dsec-mini/events/events.h5")).unwrap();
+    convert(&data("dsec-mini/test/synth_00_a/events/right/events.h5"), &out);
+    let mut a = events::open(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
     let mut b = events::open(&out).unwrap();
     for t in [49599402840i64, 49599502840] {
         assert_eq!(
@@ -77,7 +77,7 @@ fn written_h5_has_dsec_layout_and_windows() {
         );
     }
     // ms_to_idx equals the original (same np.unique/cumsum rule).
-    let fa = bicmp::events::dsec::open_h5(&data("dsec-mini/events/events.h5")).unwrap();
+    let fa = bicmp::events::dsec::open_h5(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
     let fb = bicmp::events::dsec::open_h5(&out).unwrap();
     let ma: Vec<u64> = fa
         .dataset("/ms_to_idx")
@@ -241,7 +241,7 @@ fn coordinates_outside_the_sensor() {
 #[test]
 fn empty_window_gives_zeros_and_a_warning() {
     let (s, v, rep) = events::represent(
-        &data("dsec-mini/events/events.h5"),
+        &data("dsec-mini/test/synth_00_a/events/right/events.h5"),
         None,
         49599302840,
         480,
@@ -357,9 +357,9 @@ fn cli_info_represent_convert_warp() {
     let out = d.join("r.safetensors");
     let o = bin()
         .args(["events", "represent", "--events"])
-        .arg(data("dsec-mini/events/events.h5"))
+        .arg(data("dsec-mini/test/synth_00_a/events/right/events.h5"))
         .arg("--rectify-map")
-        .arg(data("dsec-mini/events/rectify_map.h5"))
+        .arg(data("dsec-mini/test/synth_00_a/events/right/rectify_map.h5"))
         .args(["--t-us", "49599502840", "--timings", "--out"])
         .arg(&out)
         .output()
@@ -387,16 +387,16 @@ fn cli_info_represent_convert_warp() {
     let w = d.join("w.png");
     let o = bin()
         .args(["frame", "warp", "--frame"])
-        .arg(data("dsec-mini/images/rectified/000002.png"))
+        .arg(data("dsec-mini/test/synth_00_a/images/left/rectified/000002.png"))
         .arg("--calib")
-        .arg(data("dsec-mini/calibration/cam_to_cam.yaml"))
+        .arg(data("dsec-mini/test/synth_00_a/calibration/cam_to_cam.yaml"))
         .arg("--out")
         .arg(&w)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let a = bicmp::io::frames::load_frame(&w).unwrap();
-    let b = bicmp::io::frames::load_frame(&data("dsec-mini/images/warp_left/000002.png")).unwrap();
+    let b = bicmp::io::frames::load_frame(&data("dsec-mini/test/synth_00_a/images/warp_left/000002.png")).unwrap();
     assert!(a == b);
 
     let o = bin()

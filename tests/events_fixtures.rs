@@ -136,7 +136,7 @@ fn evt3_wrap24_counts_the_wrap() {
 
 #[test]
 fn dsec_mini_full_stream() {
-    let (ev, r) = read(&data("dsec-mini/events/events.h5"));
+    let (ev, r) = read(&data("dsec-mini/test/synth_00_a/events/right/events.h5"));
     assert_eq!(r.info().t_offset, T_OFFSET);
     check(&ev, &FULL, T_OFFSET, "dsec-mini events.h5");
     assert_eq!(sha(&ev, T_OFFSET), FULL.sha);
@@ -160,8 +160,8 @@ fn full_evt3_from_shared() {
 
 #[test]
 fn dsec_windows_match_the_official_slicer() {
-    let mut r = dsec::DsecReader::open(&data("dsec-mini/events/events.h5")).unwrap();
-    let map = dsec::load_rectify_map(&data("dsec-mini/events/rectify_map.h5")).unwrap();
+    let mut r = dsec::DsecReader::open(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
+    let map = dsec::load_rectify_map(&data("dsec-mini/test/synth_00_a/events/right/rectify_map.h5")).unwrap();
     assert_eq!((map.width, map.height), (640, 480));
     assert_eq!(map.get(0, 0), (2.959942102432251, -3.2714450359344482));
     assert_eq!(map.get(320, 240), (327.3951721191406, 238.29644775390625));
@@ -228,7 +228,7 @@ impl hdf5_reader::Storage for Counting {
 
 #[test]
 fn partial_dsec_reads_touch_only_needed_chunks() {
-    let path = data("dsec-mini/events/events.h5");
+    let path = data("dsec-mini/test/synth_00_a/events/right/events.h5");
     let size = std::fs::metadata(&path).unwrap().len();
     let bytes = Arc::new(AtomicU64::new(0));
     let st = Counting {

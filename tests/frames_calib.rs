@@ -15,7 +15,7 @@ const H_README: [[f64; 3]; 3] = [
 ];
 
 fn cal() -> calib::Calibration {
-    calib::load_cam_to_cam(&data("dsec-mini/calibration/cam_to_cam.yaml")).unwrap()
+    calib::load_cam_to_cam(&data("dsec-mini/test/synth_00_a/calibration/cam_to_cam.yaml")).unwrap()
 }
 
 #[test]
@@ -81,8 +81,8 @@ fn want_name(_: &frames::Image<u8>) -> &'static str {
 #[test]
 fn warp_reproduces_warp_left_000002() {
     check_warp(
-        &data("dsec-mini/images/rectified/000002.png"),
-        &data("dsec-mini/images/warp_left/000002.png"),
+        &data("dsec-mini/test/synth_00_a/images/left/rectified/000002.png"),
+        &data("dsec-mini/test/synth_00_a/images/warp_left/000002.png"),
     );
 }
 
@@ -93,12 +93,12 @@ fn warp_reproduces_warp_left_000004_from_shared() {
         eprintln!("SKIP warp_reproduces_warp_left_000004_from_shared: fixtures not found (set BICMP_SHARED)");
         return;
     };
-    check_warp(&src, &data("dsec-mini/images/warp_left/000004.png"));
+    check_warp(&src, &data("dsec-mini/test/synth_00_a/images/warp_left/000004.png"));
 }
 
 #[test]
 fn frame_tensor_is_bgr_scaled() {
-    let p = data("dsec-mini/images/warp_left/000002.png");
+    let p = data("dsec-mini/test/synth_00_a/images/warp_left/000002.png");
     let t = frames::load_frame_bgr(&p).unwrap();
     assert_eq!(t.shape, vec![1, 3, 480, 640]);
     let frames::Frame::Rgb8(img) = frames::load_frame(&p).unwrap() else {
