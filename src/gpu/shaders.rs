@@ -19,7 +19,12 @@ macro_rules! shader_table {
     };
 }
 
-shader_table!("common.wgsl", "conv2d.wgsl", "elementwise.wgsl",);
+shader_table!(
+    "common.wgsl",
+    "conv2d.wgsl",
+    "elementwise.wgsl",
+    "permute.wgsl",
+);
 
 /// The source of a shader: embedded, or read from `$BICMP_SHADER_DIR/<name>` when that
 /// variable is set (kernel development without rebuilding).

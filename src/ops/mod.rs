@@ -4,9 +4,11 @@
 pub mod conv2d;
 pub mod elementwise;
 pub mod harness;
+pub mod permute;
 
 pub use conv2d::Conv2d;
 pub use elementwise::Unary;
+pub use permute::Permute;
 
 /// Activations used by the network (applied in conv epilogues and as standalone ops).
 #[derive(Clone, Copy, Debug, PartialEq)]
