@@ -1,15 +1,21 @@
-// Elementwise ops over flat arrays.
+// Elementwise ops over flat arrays. Bindings: 1 = X (first input), 2 = Y (output),
+// 3 = Z (second input of `binary`).
 //!include common.wgsl
 
 struct Params {
     n: u32,
     act: u32,
     alpha: f32,
+    // binary: 0 add, 1 sub, 2 mul; affine: scale and shift.
+    op: u32,
+    scale: f32,
+    shift: f32,
 }
 
 @group(0) @binding(0) var<uniform> P: Params;
 @group(0) @binding(1) var<storage, read> X: array<f32>;
 @group(0) @binding(2) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(3) var<storage, read> Z: array<f32>;
 
 const WG: u32 = 256u;
 
@@ -21,4 +27,32 @@ fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
         return;
     }
     Y[i] = activate(X[i], P.act, P.alpha);
+}
+
+// y = act(x op z)
+@compute @workgroup_size(WG)
+fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    if (i >= P.n) {
+        return;
+    }
+    let a = X[i];
+    let b = Z[i];
+    var v: f32;
+    switch P.op {
+        case 1u: { v = a - b; }
+        case 2u: { v = a * b; }
+        default: { v = a + b; }
+    }
+    Y[i] = activate(v, P.act, P.alpha);
+}
+
+// y = scale * x + shift
+@compute @workgroup_size(WG)
+fn affine(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * WG;
+    if (i >= P.n) {
+        return;
+    }
+    Y[i] = P.scale * X[i] + P.shift;
 }

@@ -16,7 +16,15 @@ macro_rules! shader_table {
     };
 }
 
-shader_table!("common.wgsl", "conv2d.wgsl", "elementwise.wgsl",);
+shader_table!(
+    "common.wgsl",
+    "concat.wgsl",
+    "conv2d.wgsl",
+    "elementwise.wgsl",
+    "norm.wgsl",
+    "resize.wgsl",
+    "softmax.wgsl",
+);
 
 pub fn source(name: &str) -> Option<&'static str> {
     SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)

@@ -1,12 +1,20 @@
 //! Operations. One file per op (family): parameters, shape rule, CPU reference, GPU dispatch
 //! and tests against the CPU reference through the shared [`harness`].
 
+pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
 pub mod harness;
+pub mod norm;
+pub mod resize;
+pub mod softmax;
 
+pub use concat::{Concat, Slice};
 pub use conv2d::Conv2d;
-pub use elementwise::Unary;
+pub use elementwise::{Affine, BinOp, Binary, Unary};
+pub use norm::{fold_bn, BatchNorm, InstanceNorm};
+pub use resize::{AvgPool2, BilinearAC, Upsample2Nearest};
+pub use softmax::{ChannelSoftmax, SoftmaxWeightedSum};
 
 /// Activations used by the network (applied in conv epilogues and as standalone ops).
 #[derive(Clone, Copy, Debug, PartialEq)]
