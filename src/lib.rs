@@ -13,6 +13,7 @@ pub mod graph;
 pub mod io;
 pub mod ops;
 pub mod tensor;
+pub mod weights;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;

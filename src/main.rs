@@ -39,6 +39,7 @@ enum Cmd {
     Bench(BenchArgs),
     /// Metrics of predicted disparity PNGs against DSEC ground truth.
     Eval(bicmp::eval::cli::EvalArgs),
+    Weights(bicmp::weights::cli::WeightsArgs),
 }
 
 #[derive(Args)]
@@ -105,6 +106,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::Info => info(),
         Cmd::Bench(a) => bench(a),
         Cmd::Eval(args) => bicmp::eval::cli::run(&args),
+        Cmd::Weights(a) => bicmp::weights::cli::run(a),
     }
 }
 
