@@ -11,6 +11,7 @@ pub mod eval;
 pub mod gpu;
 pub mod graph;
 pub mod io;
+pub mod model;
 pub mod ops;
 pub mod tensor;
 pub mod weights;

@@ -44,7 +44,7 @@ enum Cmd {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// What to benchmark: `ops` (the dominant convolutions).
+    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -75,7 +75,8 @@ fn info() -> bicmp::Result<()> {
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
     let cases = match a.what.as_str() {
         "ops" => bicmp::bench::op_cases(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use ops)"),
+        "ops2d" => bicmp::ops::bench2d::bench_cases(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use ops or ops2d)"),
     };
     let mut backends = Vec::new();
     if a.backend == "gpu" || a.backend == "both" {

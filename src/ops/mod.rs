@@ -1,6 +1,7 @@
 //! Operations. One file per op (family): parameters, shape rule, CPU reference, GPU dispatch
 //! and tests against the CPU reference through the shared [`harness`].
 
+pub mod bench2d;
 pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
