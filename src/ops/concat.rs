@@ -154,6 +154,9 @@ impl Op for Slice {
                 x.len()
             ));
         }
+        if self.len == 0 {
+            return Err("slice length must be at least 1".into());
+        }
         let end = self.start.checked_add(self.len);
         if end.is_none_or(|e| e > x[self.axis]) {
             return Err(format!(
@@ -371,5 +374,11 @@ mod tests {
             len: 2,
         };
         assert!(huge.infer(&[&[3]]).unwrap_err().contains("exceeds"));
+        let empty = Slice {
+            axis: 0,
+            start: 0,
+            len: 0,
+        };
+        assert!(empty.infer(&[&[3]]).unwrap_err().contains("at least 1"));
     }
 }

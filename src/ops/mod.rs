@@ -70,6 +70,20 @@ impl Act {
             Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
         }
     }
+    /// `apply` over a slice, with the activation chosen once outside the loop so that the
+    /// piecewise-linear ones compile to branch-free vector code (a sign branch per value
+    /// mispredicts on real data: ~10x slower). Same results as `apply`.
+    pub fn apply_slice(self, y: &mut [f32]) {
+        match self {
+            Act::None => {}
+            Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::LeakyRelu(a) => y.iter_mut().for_each(|v| {
+                let x = *v;
+                *v = if x >= 0.0 { x } else { x * a };
+            }),
+            _ => y.iter_mut().for_each(|v| *v = self.apply(*v)),
+        }
+    }
 }
 
 /// Small deterministic generator (splitmix64) for test inputs and benchmarks.

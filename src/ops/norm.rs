@@ -94,14 +94,16 @@ impl Op for InstanceNorm {
             .for_each(|(p, y)| {
                 let xp = &x.data[p * hw..(p + 1) * hw];
                 let (mean, rstd) = plane_stats(xp);
-                let r = res.map(|r| &r[p * hw..(p + 1) * hw]);
-                for (j, (v, &xv)) in y.iter_mut().zip(xp).enumerate() {
-                    let mut t = ((xv as f64 - mean) * rstd) as f32;
-                    if let Some(r) = r {
-                        t += r[j];
-                    }
-                    *v = act.apply(t);
+                // Plain loops without branches (vectorised), then the activation.
+                for (v, &xv) in y.iter_mut().zip(xp) {
+                    *v = ((xv as f64 - mean) * rstd) as f32;
                 }
+                if let Some(r) = res {
+                    for (v, &rv) in y.iter_mut().zip(&r[p * hw..(p + 1) * hw]) {
+                        *v += rv;
+                    }
+                }
+                act.apply_slice(y);
             });
     }
 
@@ -159,15 +161,23 @@ impl Op for InstanceNorm {
 /// Mean and 1/sqrt(biased variance + eps) of one plane, accumulated in f64 (two passes).
 fn plane_stats(x: &[f32]) -> (f64, f64) {
     let n = x.len() as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let m2: f64 = x
-        .iter()
-        .map(|&v| {
-            let d = v as f64 - mean;
-            d * d
-        })
-        .sum();
+    let mean = sum8(x, |v| v) / n;
+    let m2 = sum8(x, |v| (v - mean) * (v - mean));
     (mean, 1.0 / (m2 / n + EPS as f64).sqrt())
+}
+
+/// `sum f(x_i)` in f64 with 8 independent accumulators (no serial dependency chain).
+#[inline]
+fn sum8(x: &[f32], f: impl Fn(f64) -> f64) -> f64 {
+    let mut acc = [0f64; 8];
+    let mut it = x.chunks_exact(8);
+    for c in &mut it {
+        for k in 0..8 {
+            acc[k] += f(c[k] as f64);
+        }
+    }
+    let tail: f64 = it.remainder().iter().map(|&v| f(v as f64)).sum();
+    acc.iter().sum::<f64>() + tail
 }
 
 /// Eval BatchNorm over dim 1 of `[N, C, ...]`: inputs x, weight, bias, running_mean,
