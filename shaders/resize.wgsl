@@ -11,7 +11,7 @@ struct Params {
     // bilinear only:
     scale_h: f32, // (h-1)/(ho-1) rounded to f32 on the host (0 when ho == 1)
     scale_w: f32,
-    order: u32,   // 0: PyTorch's generic kernel order, 1: its channels-last kernel order
+    order: u32,   // 0: PyTorch's generic kernel, 1: its channels-last kernel
     out_scale: f32,
 }
 
@@ -103,13 +103,16 @@ fn bilinear(@builtin(local_invocation_index) lid: u32,
     let v01 = X[b + ly.i0 * P.w + lx.i1];
     let v10 = X[b + ly.i1 * P.w + lx.i0];
     let v11 = X[b + ly.i1 * P.w + lx.i1];
+    // PyTorch's two CPU kernels with their compiler's FMA contractions (see ops/resize.rs).
     var v: f32;
     if (P.order == 1u) {
-        v = (ly.l0 * lx.l0) * v00 + (ly.l0 * lx.l1) * v01 + (ly.l1 * lx.l0) * v10 + (ly.l1 * lx.l1) * v11;
+        var t = fma(ly.l0 * lx.l0, v00, (ly.l0 * lx.l1) * v01);
+        t = fma(ly.l1 * lx.l0, v10, t);
+        v = fma(ly.l1 * lx.l1, v11, t);
     } else {
-        let t0 = v00 * lx.l0 + v01 * lx.l1;
-        let t1 = v10 * lx.l0 + v11 * lx.l1;
-        v = t0 * ly.l0 + t1 * ly.l1;
+        let t0 = fma(v00, lx.l0, v01 * lx.l1);
+        let t1 = fma(v10, lx.l0, v11 * lx.l1);
+        v = fma(t0, ly.l0, t1 * ly.l1);
     }
     Y[i] = v * P.out_scale;
 }

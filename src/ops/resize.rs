@@ -1,18 +1,21 @@
 //! 2-D resizing of NCHW tensors: `AvgPool2` (2x2, stride 2, floor size), `Upsample2Nearest`
 //! (`y[i,j] = x[i/2, j/2]`) and `BilinearAC` (align_corners=True to any size, times a scale).
 //!
-//! Bilinear follows PyTorch's CPU `upsample_bilinear2d` (torch 2.0) float arithmetic step by
-//! step: the source scale `(n_in-1)/(n_out-1)` is one f32 division (0 when `n_out == 1`),
-//! `src = scale * o` in f32, `i0 = trunc(src)`, `i1 = i0 + 1` unless `i0` is the last row,
-//! `l1 = src - i0`, `l0 = 1 - l1` (equal sizes copy). PyTorch then uses one of two kernels with
-//! different rounding: the generic one, `y = (v00*w0 + v01*w1)*h0 + (v10*w0 + v11*w1)*h1`, or
-//! the channels-last one, `y = (h0*w0)*v00 + (h0*w1)*v01 + (h1*w0)*v10 + (h1*w1)*v11`; it takes
-//! the channels-last one when the input is channels-last contiguous with C > 3 (for a
+//! Bilinear follows PyTorch's CPU `upsample_bilinear2d` (torch 2.0, x86-64 build) float
+//! arithmetic step by step: the source scale `(n_in-1)/(n_out-1)` is one f32 division (0 when
+//! `n_out == 1`), `src = scale * o` in f32, `i0 = trunc(src)`, `i1 = i0 + 1` unless `i0` is the
+//! last row, `l1 = src - i0`, `l0 = 1 - l1` (equal sizes copy). PyTorch then uses one of two
+//! kernels with different rounding, and its compiler contracted their multiply-adds into FMAs:
+//! - generic: `t0 = fma(v00, w0, v01*w1)`, `t1 = fma(v10, w0, v11*w1)`, `y = fma(t0, h0, t1*h1)`;
+//! - channels-last: `t = fma(h0*w0, v00, (h0*w1)*v01)`, `t = fma(h1*w0, v10, t)`,
+//!   `y = fma(h1*w1, v11, t)`.
+//!
+//! It takes the channels-last one when the input is channels-last contiguous with C > 3 (for a
 //! contiguous NCHW tensor: H*W == 1) or when `out_h + out_w <= 128` (this happens in the
-//! network: the 80x144 case resizes 40x72 to 20x36). [`bilinear_order`] makes that choice the
+//! network: the 80x144 case resizes 40x72 to 20x36); [`bilinear_order`] makes that choice the
 //! same way. (PyTorch also takes it for C == 3 with one thread; no 3-channel tensor is resized
-//! in this network.) Whether PyTorch's compiler contracted any of these products into FMAs is
-//! not known; on our side the CPU path does not, the GPU driver may (~1 ulp).
+//! in this network.) This reproduces the official resizes of case 2 bit for bit, both kernels
+//! (tests/bilinear_golden.rs). The GPU uses WGSL `fma`, which the driver may or may not fuse.
 
 use super::want_rank;
 use crate::error::Result;
@@ -201,9 +204,13 @@ impl Op for BilinearAC {
                     for (ox, &(x0, x1, w0, w1)) in lx.iter().enumerate() {
                         let (v00, v01, v10, v11) = (r0[x0], r0[x1], r1[x0], r1[x1]);
                         let v = if cl {
-                            (h0 * w0) * v00 + (h0 * w1) * v01 + (h1 * w0) * v10 + (h1 * w1) * v11
+                            let t = (h0 * w0).mul_add(v00, (h0 * w1) * v01);
+                            let t = (h1 * w0).mul_add(v10, t);
+                            (h1 * w1).mul_add(v11, t)
                         } else {
-                            (v00 * w0 + v01 * w1) * h0 + (v10 * w0 + v11 * w1) * h1
+                            let t0 = v00.mul_add(w0, v01 * w1);
+                            let t1 = v10.mul_add(w0, v11 * w1);
+                            t0.mul_add(h0, t1 * h1)
                         };
                         yp[oy * wo + ox] = v * scale;
                     }
@@ -363,8 +370,8 @@ mod tests {
 
     #[test]
     fn bilinear_gpu_matches_cpu() {
-        // Bound: the same f32 operations, the host computes the scales; a GPU compiler may fuse
-        // a multiply-add (1 ulp of the larger term) -> a few ulp of max|ref|.
+        // Bound: the same f32 operations, the host computes the scales; a GPU may split an fma
+        // into a multiply and an add (1 ulp of the larger term) -> a few ulp of max|ref|.
         for (shape, ho, wo, scale) in [
             ([1, 1, 24, 40], 12, 20, 0.5),
             ([1, 1, 40, 72], 80, 144, 2.0),
