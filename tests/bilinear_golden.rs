@@ -3,6 +3,7 @@
 //!   which PyTorch 2.0 runs through its channels-last kernel (out_h + out_w = 56 <= 128);
 //! - stage-1 predictions: `iter.pred.k = 2 * bilinear_ac(iter.s8.k.up4 [40x72] -> 80x144)`,
 //!   through its generic kernel.
+//!
 //! The CPU reference must be bit-identical (same f32 operations, FMAs included); the GPU is held
 //! to the intermediates tolerance of reference/README.md (rel_l2 <= 2e-5, max_abs <=
 //! 5e-5 * max(1, max|ref|)), its bit-identical share is printed.
