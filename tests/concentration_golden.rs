@@ -1,6 +1,7 @@
 //! ConcentrationNet (spec T2) end to end against the official code: conv2d + folded BatchNorm
 //! + LeakyReLU + avg-pool + nearest upsampling + concat + softmax-weighted sum, with the seeded
 //! weights, from `input.event_stack` to `stage.ev_branch.concentration` of the 80x144 case 2.
+//!
 //! Tolerance (reference/README.md, intermediates): rel_l2 <= 2e-5 and
 //! max_abs <= 5e-5 * max(1, max|ref|).
 //! Reads /work/shared/reference directly for now and SKIPS (with a message) when it is absent.
