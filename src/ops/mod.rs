@@ -7,6 +7,7 @@ pub mod conv2d;
 pub mod elementwise;
 pub mod harness;
 pub mod norm;
+pub mod permute;
 pub mod resize;
 pub mod softmax;
 
@@ -14,6 +15,7 @@ pub use concat::{Concat, Slice};
 pub use conv2d::Conv2d;
 pub use elementwise::{Affine, BinOp, Binary, Unary};
 pub use norm::{fold_bn, BatchNorm, InstanceNorm};
+pub use permute::Permute;
 pub use resize::{AvgPool2, BilinearAC, Upsample2Nearest};
 pub use softmax::{ChannelSoftmax, SoftmaxWeightedSum};
 
