@@ -32,8 +32,9 @@ struct Params {
 @group(0) @binding(0) var<uniform> P: Params;
 
 const WG: u32 = 256u;
-const VPT: u32 = 16u;            // values per invocation in in_stats
-const CHUNK: u32 = WG * VPT;     // values per in_stats workgroup (ops::norm::IN_CHUNK)
+// Values per invocation in in_stats, and per in_stats workgroup (ops::norm::IN_CHUNK).
+const VPT: u32 = 16u;
+const CHUNK: u32 = WG * VPT;
 
 var<workgroup> red: array<vec2<f32>, WG>;
 var<workgroup> red_n: array<f32, WG>;
@@ -68,29 +69,27 @@ fn in_stats(@builtin(local_invocation_index) lid: u32,
     let piece = g - plane * P.chunks;
     let base = plane * P.hw + piece * CHUNK;
     let n = min(CHUNK, P.hw - piece * CHUNK);
-    var v: array<f32, VPT>;
+    // The piece's values stay in registers (straight-line code, scalar variables).
     var s = 0.0;
-    for (var k = 0u; k < VPT; k++) {
-        let j = k * WG + lid;
-        var x = 0.0;
-        if (j < n) {
-            x = SX[base + j];
-        }
-        v[k] = x;
-        s += x;
+//!for k in 0..VPT
+    var v{k} = 0.0;
+    if ({k}u * WG + lid < n) {
+        v{k} = SX[base + {k}u * WG + lid];
     }
+    s += v{k};
+//!end
     red[lid] = vec2<f32>(s, 0.0);
     let fn_ = f32(n);
     let m = reduce_red(lid).x / fn_;
     var d1 = 0.0;
     var d2 = 0.0;
-    for (var k = 0u; k < VPT; k++) {
-        if (k * WG + lid < n) {
-            let d = v[k] - m;
-            d1 += d;
-            d2 += d * d;
-        }
+//!for k in 0..VPT
+    if ({k}u * WG + lid < n) {
+        let d = v{k} - m;
+        d1 += d;
+        d2 += d * d;
     }
+//!end
     red[lid] = vec2<f32>(d1, d2);
     let r = reduce_red(lid);
     if (lid == 0u) {

@@ -8,6 +8,7 @@
 
 use bicmp::graph::{Backend, CompileOptions, Graph, Program};
 use bicmp::model::concentration::{concentration_net, PREFIX};
+use bicmp::ops::Permute;
 use bicmp::tensor::{diff, get_f32, read_safetensors};
 use bicmp::weights::{expected_keys, seeded::seeded_tensor, Weights};
 use bicmp::Tensor;
@@ -16,21 +17,6 @@ use std::path::Path;
 use std::sync::Arc;
 
 const CASE2: &str = "/work/shared/reference/case2_small.safetensors";
-
-/// `rearrange(event, 'b c h w t s -> b (c s t) h w')` with c = t = 1: [B,1,H,W,1,S] -> [B,S,H,W].
-fn stack_to_nchw(e: &Tensor) -> Tensor {
-    let (b, h, w, s) = (e.shape[0], e.shape[2], e.shape[3], e.shape[5]);
-    assert_eq!((e.shape[1], e.shape[4]), (1, 1));
-    let mut y = Tensor::zeros(&[b, s, h, w]);
-    for n in 0..b {
-        for k in 0..s {
-            for p in 0..h * w {
-                y.data[(n * s + k) * h * w + p] = e.data[(n * h * w + p) * s + k];
-            }
-        }
-    }
-    y
-}
 
 fn seeded_concentration_weights() -> Weights {
     let t: BTreeMap<String, Tensor> = expected_keys()
@@ -48,12 +34,17 @@ fn concentration_net_matches_official_case2() {
         return;
     }
     let r = read_safetensors(Path::new(CASE2)).unwrap();
-    let ev10 = stack_to_nchw(&get_f32(&r, "input.event_stack").unwrap());
+    let ev = get_f32(&r, "input.event_stack").unwrap();
     let want = get_f32(&r, "stage.ev_branch.concentration").unwrap();
     let w = seeded_concentration_weights();
     let mut g = Graph::new();
-    let x = g.input("ev10", &ev10.shape);
-    let e = concentration_net(&mut g, &w, PREFIX, x).unwrap();
+    let x = g.input("event", &ev.shape);
+    // rearrange(event, 'b c h w t s -> b (c s t) h w')
+    let s = ev.shape.clone();
+    let rearrange =
+        Permute::new(&[0, 1, 5, 4, 2, 3]).reshape(&[s[0], s[1] * s[5] * s[4], s[2], s[3]]);
+    let ev10 = g.op1("rearrange", rearrange, &[x]).unwrap();
+    let e = concentration_net(&mut g, &w, PREFIX, ev10).unwrap();
     g.mark_output(e);
     assert_eq!(g.shape(e), want.shape.as_slice());
     let g = Arc::new(g);
@@ -63,7 +54,7 @@ fn concentration_net_matches_official_case2() {
     }
     for b in backends {
         let mut p = Program::compile(&b, g.clone(), CompileOptions::default()).unwrap();
-        p.set_input(x, &ev10).unwrap();
+        p.set_input(x, &ev).unwrap();
         p.run().unwrap();
         let got = p.read(e).unwrap();
         let d = diff(&got.data, &want.data);
