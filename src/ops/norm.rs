@@ -549,7 +549,7 @@ mod tests {
             let d = crate::tensor::diff(&got.data, &want.data);
             // The folded conv reassociates one multiply: sum(w*s*x) instead of s*sum(w*x) (plus
             // one rounding of each w*s and of the bias): the two differ by f32 rounding of the
-            // K = 9*cin term sums only, measured ~1e-7 of max|ref| (bound 2e-6, far inside the
+            // K = 9*cin term sums only, measured up to 4e-7 of max|ref| (bound 2e-6, far inside the
             // 2e-5 golden-tensor tolerance).
             assert!(
                 d.max_abs <= 2e-6 * d.max_abs_ref,
