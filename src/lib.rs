@@ -12,8 +12,10 @@ pub mod events;
 pub mod gpu;
 pub mod graph;
 pub mod io;
+pub mod model;
 pub mod ops;
 pub mod tensor;
+pub mod weights;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;

@@ -45,11 +45,12 @@ enum Cmd {
     Bench(BenchArgs),
     /// Metrics of predicted disparity PNGs against DSEC ground truth.
     Eval(bicmp::eval::cli::EvalArgs),
+    Weights(bicmp::weights::cli::WeightsArgs),
 }
 
 #[derive(Args)]
 struct BenchArgs {
-    /// What to benchmark: `ops` (the dominant convolutions).
+    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -80,7 +81,8 @@ fn info() -> bicmp::Result<()> {
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
     let cases = match a.what.as_str() {
         "ops" => bicmp::bench::op_cases(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use ops)"),
+        "ops2d" => bicmp::ops::bench2d::bench_cases(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use ops or ops2d)"),
     };
     let mut backends = Vec::new();
     if a.backend == "gpu" || a.backend == "both" {
@@ -113,6 +115,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::Info => info(),
         Cmd::Bench(a) => bench(a),
         Cmd::Eval(args) => bicmp::eval::cli::run(&args),
+        Cmd::Weights(a) => bicmp::weights::cli::run(a),
     }
 }
 

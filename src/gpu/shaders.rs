@@ -21,9 +21,13 @@ macro_rules! shader_table {
 
 shader_table!(
     "common.wgsl",
+    "concat.wgsl",
     "conv2d.wgsl",
     "elementwise.wgsl",
+    "norm.wgsl",
     "permute.wgsl",
+    "resize.wgsl",
+    "softmax.wgsl",
 );
 
 /// The source of a shader: embedded, or read from `$BICMP_SHADER_DIR/<name>` when that
