@@ -12,7 +12,7 @@ pub mod events;
 pub mod gpu;
 pub mod graph;
 pub mod io;
-pub mod model;
+
 pub mod ops;
 pub mod tensor;
 pub mod weights;
