@@ -8,9 +8,11 @@
 pub mod bench;
 pub mod error;
 pub mod eval;
+pub mod events;
 pub mod gpu;
 pub mod graph;
 pub mod io;
+
 pub mod ops;
 pub mod tensor;
 pub mod weights;

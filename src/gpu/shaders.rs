@@ -21,8 +21,13 @@ macro_rules! shader_table {
 
 shader_table!(
     "common.wgsl",
+    "concat.wgsl",
     "conv2d.wgsl",
     "elementwise.wgsl",
+    "norm.wgsl",
+    "permute.wgsl",
+    "resize.wgsl",
+    "softmax.wgsl",
     "gwc.wgsl",
     "lookup.wgsl",
     "convex_up.wgsl",
