@@ -33,6 +33,12 @@ impl BackendArg {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Event files: info, convert, represent.
+    #[command(subcommand)]
+    Events(bicmp::events::cli::EventsCmd),
+    /// Frames: warp a left frame into the left event camera.
+    #[command(subcommand)]
+    Frame(bicmp::io::frame_cli::FrameCmd),
     /// List the GPU adapters, the one bicmp would use, and its limits and features.
     Info,
     /// Benchmarks (GFLOP/s, GB/s) with the device named.
@@ -44,7 +50,7 @@ enum Cmd {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// What to benchmark: `ops` (the dominant convolutions).
+    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -75,7 +81,8 @@ fn info() -> bicmp::Result<()> {
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
     let cases = match a.what.as_str() {
         "ops" => bicmp::bench::op_cases(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use ops)"),
+        "ops2d" => bicmp::ops::bench2d::bench_cases(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use ops or ops2d)"),
     };
     let mut backends = Vec::new();
     if a.backend == "gpu" || a.backend == "both" {
@@ -103,6 +110,8 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
 
 fn run(cli: Cli) -> bicmp::Result<()> {
     match cli.cmd {
+        Cmd::Events(c) => bicmp::events::cli::run(c),
+        Cmd::Frame(c) => bicmp::io::frame_cli::run(c),
         Cmd::Info => info(),
         Cmd::Bench(a) => bench(a),
         Cmd::Eval(args) => bicmp::eval::cli::run(&args),

@@ -9,7 +9,7 @@ use bicmp::weights::{read_pth, read_pth_bytes, PthOptions, PthReader};
 use common::*;
 
 fn case7_json() -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(data("case7_checkpoint.json")).unwrap()).unwrap()
+    serde_json::from_str(&std::fs::read_to_string(wdata("case7_checkpoint.json")).unwrap()).unwrap()
 }
 
 fn check_case7(ck: &bicmp::weights::PthCheckpoint) {
@@ -66,9 +66,9 @@ fn check_case7(ck: &bicmp::weights::PthCheckpoint) {
 #[test]
 fn case7_checkpoints_convert_to_the_reference_values() {
     for f in ["case7_checkpoint.pth", "case7_checkpoint_cudatag.pth"] {
-        let ck = read_pth(&data(f)).unwrap();
+        let ck = read_pth(&wdata(f)).unwrap();
         check_case7(&ck);
-        let r = PthReader::open(&data(f), &PthOptions::default()).unwrap();
+        let r = PthReader::open(&wdata(f), &PthOptions::default()).unwrap();
         assert_eq!(r.protocol, 2);
         assert_eq!(r.format_version.as_deref(), Some("3"));
         let want_loc = if f.contains("cuda") { "cuda:0" } else { "cpu" };
@@ -85,7 +85,7 @@ fn case7_cli_convert_writes_the_same_values() {
         let (code, stdout, stderr) = run(&[
             "weights",
             "convert",
-            data(f).to_str().unwrap(),
+            wdata(f).to_str().unwrap(),
             out.to_str().unwrap(),
         ]);
         assert_eq!(code, 1);
@@ -98,7 +98,7 @@ fn case7_cli_convert_writes_the_same_values() {
         let (code, stdout, stderr) = run(&[
             "weights",
             "convert",
-            data(f).to_str().unwrap(),
+            wdata(f).to_str().unwrap(),
             out.to_str().unwrap(),
             "--force",
         ]);
@@ -505,7 +505,7 @@ fn broken_checkpoints_get_clear_errors() {
 
 #[test]
 fn truncated_and_flipped_pth_never_panics() {
-    let good = std::fs::read(data("case7_checkpoint_cudatag.pth")).unwrap();
+    let good = std::fs::read(wdata("case7_checkpoint_cudatag.pth")).unwrap();
     let len = good.len();
     // truncated at many points, including inside data.pkl, the data, and the central directory
     let mut cuts: Vec<usize> = (0..64).map(|i| i * len / 64).collect();

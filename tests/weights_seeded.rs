@@ -6,11 +6,11 @@ mod common;
 use bicmp::tensor::{DType, RawTensor};
 use bicmp::weights::seeded::{fnv1a64, seeded_raw, seeded_values, uniform};
 use bicmp::weights::{expected_keys, Keep, Weights};
-use common::{data, run, scratch};
+use common::{run, scratch, wdata};
 use std::collections::BTreeMap;
 
 fn json(name: &str) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(data(name)).unwrap()).unwrap()
+    serde_json::from_str(&std::fs::read_to_string(wdata(name)).unwrap()).unwrap()
 }
 
 fn hex(v: &serde_json::Value) -> u64 {

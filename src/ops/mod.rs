@@ -1,12 +1,23 @@
 //! Operations. One file per op (family): parameters, shape rule, CPU reference, GPU dispatch
 //! and tests against the CPU reference through the shared [`harness`].
 
+pub mod bench2d;
+pub mod concat;
 pub mod conv2d;
 pub mod elementwise;
 pub mod harness;
+pub mod norm;
+pub mod permute;
+pub mod resize;
+pub mod softmax;
 
+pub use concat::{Concat, Slice};
 pub use conv2d::Conv2d;
-pub use elementwise::Unary;
+pub use elementwise::{Affine, BinOp, Binary, Unary};
+pub use norm::{fold_bn, BatchNorm, InstanceNorm};
+pub use permute::Permute;
+pub use resize::{AvgPool2, BilinearAC, Upsample2Nearest};
+pub use softmax::{ChannelSoftmax, SoftmaxWeightedSum};
 
 /// Activations used by the network (applied in conv epilogues and as standalone ops).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -59,6 +70,20 @@ impl Act {
             }
             Act::Tanh => (x as f64).tanh() as f32,
             Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
+        }
+    }
+    /// `apply` over a slice, with the activation chosen once outside the loop so that the
+    /// piecewise-linear ones compile to branch-free vector code (a sign branch per value
+    /// mispredicts on real data: ~10x slower). Same results as `apply`.
+    pub fn apply_slice(self, y: &mut [f32]) {
+        match self {
+            Act::None => {}
+            Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::LeakyRelu(a) => y.iter_mut().for_each(|v| {
+                let x = *v;
+                *v = if x >= 0.0 { x } else { x * a };
+            }),
+            _ => y.iter_mut().for_each(|v| *v = self.apply(*v)),
         }
     }
 }
