@@ -162,7 +162,7 @@ fn seeds_are_valid() {
 
 #[test]
 fn mutated_pickles_never_panic() {
-    let seeds = vec![
+    let seeds = [
         small_pickle(),
         case7_pickle()[..4000].to_vec(),
         case7_pickle(),

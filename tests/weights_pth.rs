@@ -384,7 +384,7 @@ fn err_of(bytes: Vec<u8>) -> String {
 #[test]
 fn broken_checkpoints_get_clear_errors() {
     let spec = TensorSpec::contiguous("w", "FloatStorage", "0", &[4]);
-    let good_pkl = state_dict_pickle(&[spec.clone()], &|_| {});
+    let good_pkl = state_dict_pickle(std::slice::from_ref(&spec), &|_| {});
     let four = f32_bytes(&[1., 2., 3., 4.]);
     assert!(read_pth_bytes(
         checkpoint(good_pkl.clone(), &[("0", four.clone())]),

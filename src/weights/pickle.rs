@@ -1311,12 +1311,8 @@ mod tests {
         let pk = parse(p).unwrap();
         assert!(describe(&pk, &pk.root).starts_with("list"));
         let mut deep = vec![0x80, 2];
-        for _ in 0..100_000 {
-            deep.push(b']');
-        }
-        for _ in 0..99_999 {
-            deep.push(b'a');
-        }
+        deep.extend(std::iter::repeat_n(b']', 100_000));
+        deep.extend(std::iter::repeat_n(b'a', 99_999));
         deep.push(b'.');
         let pk = parse(&deep).unwrap();
         drop(pk);

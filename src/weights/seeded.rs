@@ -66,7 +66,7 @@ fn rule(key: &str, shape: &[usize]) -> Rule {
         Rule::Rank1Weight
     } else if shape.len() >= 2 {
         let n = numel(shape);
-        let fan_in = if shape[0] == 0 { 0 } else { n / shape[0] };
+        let fan_in = n.checked_div(shape[0]).unwrap_or(0);
         Rule::Fan(if fan_in == 0 {
             0.0
         } else {

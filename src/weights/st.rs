@@ -212,7 +212,7 @@ pub fn read_header(r: &mut impl Read, file_len: u64) -> Result<StHeader> {
         bail!("invalid header: {}{more}", shown.join("; "));
     }
     // The data must be tiled exactly.
-    entries.sort_by(|x, y| (x.start, x.len).cmp(&(y.start, y.len)));
+    entries.sort_by_key(|e| (e.start, e.len));
     let mut cursor = data_start;
     let mut prev: Option<&StEntry> = None;
     for e in &entries {
