@@ -186,7 +186,7 @@ fn missing_and_wrong_kind_files_explain_what_to_do() {
     ] {
         assert!(e.contains(want), "{want}: {e}");
     }
-    let e = Weights::load(&data("case7_checkpoint.pth"))
+    let e = Weights::load(&wdata("case7_checkpoint.pth"))
         .unwrap_err()
         .to_string();
     assert!(

@@ -121,7 +121,7 @@ fn small_pth() -> Vec<u8> {
 
 fn case7_pickle() -> Vec<u8> {
     let mut z = zip::ZipArchive::new(std::io::Cursor::new(
-        std::fs::read(data("case7_checkpoint.pth")).unwrap(),
+        std::fs::read(wdata("case7_checkpoint.pth")).unwrap(),
     ))
     .unwrap();
     let mut f = z.by_name("case7_checkpoint/data.pkl").unwrap();
@@ -162,7 +162,7 @@ fn seeds_are_valid() {
 
 #[test]
 fn mutated_pickles_never_panic() {
-    let seeds = vec![
+    let seeds = [
         small_pickle(),
         case7_pickle()[..4000].to_vec(),
         case7_pickle(),
