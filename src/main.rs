@@ -50,7 +50,8 @@ enum Cmd {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops).
+    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops),
+    /// `stereo` (gwc volumes, disparity pyramids, lookups, convex upsampling, GRU gates).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -82,7 +83,13 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
     let cases = match a.what.as_str() {
         "ops" => bicmp::bench::op_cases(),
         "ops2d" => bicmp::ops::bench2d::bench_cases(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use ops or ops2d)"),
+        "stereo" => bicmp::ops::gwc::bench_cases()
+            .into_iter()
+            .chain(bicmp::ops::lookup::bench_cases())
+            .chain(bicmp::ops::convex::bench_cases())
+            .chain(bicmp::ops::gru::bench_cases())
+            .collect(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use ops, ops2d or stereo)"),
     };
     let mut backends = Vec::new();
     if a.backend == "gpu" || a.backend == "both" {
