@@ -16,7 +16,14 @@ macro_rules! shader_table {
     };
 }
 
-shader_table!("common.wgsl", "conv2d.wgsl", "elementwise.wgsl",);
+shader_table!(
+    "attention3d.wgsl",
+    "common.wgsl",
+    "conv2d.wgsl",
+    "conv3d.wgsl",
+    "convt3d.wgsl",
+    "elementwise.wgsl",
+);
 
 pub fn source(name: &str) -> Option<&'static str> {
     SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)

@@ -1,11 +1,17 @@
 //! Operations. One file per op (family): parameters, shape rule, CPU reference, GPU dispatch
 //! and tests against the CPU reference through the shared [`harness`].
 
+pub mod attention3d;
 pub mod conv2d;
+pub mod conv3d;
+pub mod convt3d;
 pub mod elementwise;
 pub mod harness;
 
+pub use attention3d::WindowAttention3d;
 pub use conv2d::Conv2d;
+pub use conv3d::Conv3d;
+pub use convt3d::ConvTranspose3d;
 pub use elementwise::Unary;
 
 /// Activations used by the network (applied in conv epilogues and as standalone ops).

@@ -1,0 +1,176 @@
+// Conv3d as an implicit GEMM: C[co, p] = sum_k W[co, k] * X_col[k, p] with p = (od, oy, ox)
+// and k = (tap, ci), tap = (a, b, c) of the kd x kh x kw kernel. The im2col column is gathered
+// on the fly (zero padding) and never materialised. Same tiling as conv2d.wgsl: a workgroup
+// computes a BM x BN tile (BM output channels x BN output voxels), each invocation RM x RN
+// accumulators (register blocking), K advancing by BK through workgroup memory.
+//
+// Difference from conv2d.wgsl: K runs tap-outer, channel-inner, so inside one BK step every
+// loaded column shares one tap. Each invocation decodes its B-tile columns (od, oy, ox) once,
+// and per tap only a bounds check and one offset: the inner gather is `X[base + ci * DHW]`,
+// with no divisions. Channels are padded to whole BK chunks per tap (zeros).
+// Epilogue: + bias[co], + residual, then the activation.
+//!include common.wgsl
+
+struct Params {
+    cin: u32, d: u32, h: u32, w: u32,
+    cout: u32, od: u32, oh: u32, ow: u32,
+    kd: u32, kh: u32, kw: u32,
+    s: u32, p: u32,
+    n_pix: u32, taps: u32, tiles_n: u32, tiles: u32,
+    act: u32, alpha: f32, has_bias: u32, has_res: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: Params;
+@group(0) @binding(1) var<storage, read> X: array<f32>;
+@group(0) @binding(2) var<storage, read> Wt: array<f32>;
+@group(0) @binding(3) var<storage, read> Bias: array<f32>;
+@group(0) @binding(4) var<storage, read> Res: array<f32>;
+@group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+
+const TM: u32 = 4u;
+const TN: u32 = 64u;
+const RM: u32 = 8u;
+const RN: u32 = 4u;
+const BK: u32 = 8u;
+// B-tile columns each invocation loads: BN / NT when BN > NT, else 1 (set by the op).
+const CPT: u32 = 1u;
+const NT: u32 = TM * TN;
+const BM: u32 = TM * RM;
+const BN: u32 = TN * RN;
+// Invocations per loaded B row (min(BN, NT)), row step between an invocation's loads, loads
+// per column. The op checks NT % LW == 0 and BK % KSTEP == 0.
+const LW: u32 = BN / CPT;
+const KSTEP: u32 = NT / LW;
+const RPC: u32 = BK / KSTEP;
+
+var<workgroup> As: array<f32, BK * BM>;
+var<workgroup> Bs: array<f32, BK * BN>;
+
+@compute @workgroup_size(NT)
+fn main(@builtin(local_invocation_index) lid: u32,
+        @builtin(workgroup_id) wid: vec3<u32>,
+        @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = linear_wg(wid, nwg);
+    if (tile >= P.tiles) {
+        return;
+    }
+    let img = wid.z;
+    let m0 = (tile / P.tiles_n) * BM;
+    let p0 = (tile % P.tiles_n) * BN;
+    let tx = lid % TN;
+    let ty = lid / TN;
+    let hw = P.h * P.w;
+    let dhw = P.d * hw;
+    let x_base = img * P.cin * dhw;
+    let kk0 = lid / LW;
+
+    // The output voxels of this invocation's B-tile columns, as the input corner of their window.
+    var cz: array<i32, CPT>;
+    var cy: array<i32, CPT>;
+    var cx: array<i32, CPT>;
+    var cok: array<bool, CPT>;
+    for (var c = 0u; c < CPT; c++) {
+        let pp = p0 + lid % LW + c * LW;
+        cok[c] = pp < P.n_pix;
+        let ox = pp % P.ow;
+        let t = pp / P.ow;
+        let oy = t % P.oh;
+        let oz = t / P.oh;
+        cz[c] = i32(oz * P.s) - i32(P.p);
+        cy[c] = i32(oy * P.s) - i32(P.p);
+        cx[c] = i32(ox * P.s) - i32(P.p);
+    }
+
+    var acc: array<f32, RM * RN>;
+    for (var i = 0u; i < RM * RN; i++) {
+        acc[i] = 0.0;
+    }
+
+    var off: array<u32, CPT>;
+    var ok: array<bool, CPT>;
+    let khw = P.kh * P.kw;
+    for (var tap = 0u; tap < P.taps; tap++) {
+        let a = tap / khw;
+        let r = tap - a * khw;
+        let b = r / P.kw;
+        let cc = r - b * P.kw;
+        for (var c = 0u; c < CPT; c++) {
+            let iz = cz[c] + i32(a);
+            let iy = cy[c] + i32(b);
+            let ix = cx[c] + i32(cc);
+            ok[c] = cok[c] && iz >= 0 && iz < i32(P.d) && iy >= 0 && iy < i32(P.h) && ix >= 0 && ix < i32(P.w);
+            off[c] = 0u;
+            if (ok[c]) {
+                off[c] = x_base + u32(iz) * hw + u32(iy) * P.w + u32(ix);
+            }
+        }
+        for (var ci0 = 0u; ci0 < P.cin; ci0 += BK) {
+            // Weights: As[kk][mm] = W[m0 + mm, ci0 + kk, tap].
+            for (var i = lid; i < BK * BM; i += NT) {
+                let kk = i % BK;
+                let mm = i / BK;
+                let m = m0 + mm;
+                let ci = ci0 + kk;
+                var v = 0.0;
+                if (m < P.cout && ci < P.cin) {
+                    v = Wt[(m * P.cin + ci) * P.taps + tap];
+                }
+                As[kk * BM + mm] = v;
+            }
+            // Input: Bs[kk][nn] = X[ci0 + kk, voxel of column nn shifted by the tap].
+            for (var c = 0u; c < CPT; c++) {
+                let nn = lid % LW + c * LW;
+                for (var j = 0u; j < RPC; j++) {
+                    let kk = kk0 + j * KSTEP;
+                    let ci = ci0 + kk;
+                    var v = 0.0;
+                    if (ok[c] && ci < P.cin) {
+                        v = X[off[c] + ci * dhw];
+                    }
+                    Bs[kk * BN + nn] = v;
+                }
+            }
+            workgroupBarrier();
+            for (var kk = 0u; kk < BK; kk++) {
+                var av: array<f32, RM>;
+                var bv: array<f32, RN>;
+                for (var i = 0u; i < RM; i++) {
+                    av[i] = As[kk * BM + ty + i * TM];
+                }
+                for (var j = 0u; j < RN; j++) {
+                    bv[j] = Bs[kk * BN + tx + j * TN];
+                }
+                for (var i = 0u; i < RM; i++) {
+                    for (var j = 0u; j < RN; j++) {
+                        acc[i * RN + j] = fma(av[i], bv[j], acc[i * RN + j]);
+                    }
+                }
+            }
+            workgroupBarrier();
+        }
+    }
+
+    let y_base = img * P.cout * P.n_pix;
+    for (var i = 0u; i < RM; i++) {
+        let m = m0 + ty + i * TM;
+        if (m >= P.cout) {
+            continue;
+        }
+        var bias = 0.0;
+        if (P.has_bias != 0u) {
+            bias = Bias[m];
+        }
+        for (var j = 0u; j < RN; j++) {
+            let pp = p0 + tx + j * TN;
+            if (pp >= P.n_pix) {
+                continue;
+            }
+            let o = y_base + m * P.n_pix + pp;
+            var v = acc[i * RN + j] + bias;
+            if (P.has_res != 0u) {
+                v += Res[o];
+            }
+            Y[o] = activate(v, P.act, P.alpha);
+        }
+    }
+}
