@@ -43,8 +43,11 @@ const LW: u32 = BN / CPT;
 const KSTEP: u32 = NT / LW;
 const RPC: u32 = BK / KSTEP;
 
-var<workgroup> As: array<f32, BK * BM>;
-var<workgroup> Bs: array<f32, BK * BN>;
+// Tiles as vec4 rows: invocation (ty, tx) owns the RM rows ty*RM.. and RN columns tx*RN.., so
+// its operands are RM/4 + RN/4 vec4 loads per k (lavapipe gathers workgroup loads lane by
+// lane, so 4 floats per load quarter the gathers). RM and RN must be multiples of 4.
+var<workgroup> As: array<vec4<f32>, BK * BM / 4>;
+var<workgroup> Bs: array<vec4<f32>, BK * BN / 4>;
 
 @compute @workgroup_size(NT)
 fn main(@builtin(local_invocation_index) lid: u32,
@@ -81,9 +84,9 @@ fn main(@builtin(local_invocation_index) lid: u32,
         cx[c] = i32(ox * P.s) - i32(P.p);
     }
 
-    var acc: array<f32, RM * RN>;
-    for (var i = 0u; i < RM * RN; i++) {
-        acc[i] = 0.0;
+    var acc: array<vec4<f32>, RM * RN / 4>;
+    for (var i = 0u; i < RM * RN / 4u; i++) {
+        acc[i] = vec4<f32>(0.0);
     }
 
     var off: array<u32, CPT>;
@@ -115,7 +118,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
                 if (m < P.cout && ci < P.cin) {
                     v = Wt[(m * P.cin + ci) * P.taps + tap];
                 }
-                As[kk * BM + mm] = v;
+                As[(kk * BM + mm) / 4u][mm % 4u] = v;
             }
             // Input: Bs[kk][nn] = X[ci0 + kk, voxel of column nn shifted by the tap].
             for (var c = 0u; c < CPT; c++) {
@@ -127,22 +130,23 @@ fn main(@builtin(local_invocation_index) lid: u32,
                     if (ok[c] && ci < P.cin) {
                         v = X[off[c] + ci * dhw];
                     }
-                    Bs[kk * BN + nn] = v;
+                    Bs[(kk * BN + nn) / 4u][nn % 4u] = v;
                 }
             }
             workgroupBarrier();
             for (var kk = 0u; kk < BK; kk++) {
-                var av: array<f32, RM>;
-                var bv: array<f32, RN>;
-                for (var i = 0u; i < RM; i++) {
-                    av[i] = As[kk * BM + ty + i * TM];
+                var av: array<vec4<f32>, RM / 4>;
+                var bv: array<vec4<f32>, RN / 4>;
+                for (var i = 0u; i < RM / 4u; i++) {
+                    av[i] = As[kk * (BM / 4u) + ty * (RM / 4u) + i];
                 }
-                for (var j = 0u; j < RN; j++) {
-                    bv[j] = Bs[kk * BN + tx + j * TN];
+                for (var j = 0u; j < RN / 4u; j++) {
+                    bv[j] = Bs[kk * (BN / 4u) + tx * (RN / 4u) + j];
                 }
                 for (var i = 0u; i < RM; i++) {
-                    for (var j = 0u; j < RN; j++) {
-                        acc[i * RN + j] = fma(av[i], bv[j], acc[i * RN + j]);
+                    let a = vec4<f32>(av[i / 4u][i % 4u]);
+                    for (var j = 0u; j < RN / 4u; j++) {
+                        acc[i * (RN / 4u) + j] = fma(a, bv[j], acc[i * (RN / 4u) + j]);
                     }
                 }
             }
@@ -152,7 +156,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
 
     let y_base = img * P.cout * P.n_pix;
     for (var i = 0u; i < RM; i++) {
-        let m = m0 + ty + i * TM;
+        let m = m0 + ty * RM + i;
         if (m >= P.cout) {
             continue;
         }
@@ -161,12 +165,12 @@ fn main(@builtin(local_invocation_index) lid: u32,
             bias = Bias[m];
         }
         for (var j = 0u; j < RN; j++) {
-            let pp = p0 + tx + j * TN;
+            let pp = p0 + tx * RN + j;
             if (pp >= P.n_pix) {
                 continue;
             }
             let o = y_base + m * P.n_pix + pp;
-            var v = acc[i * RN + j] + bias;
+            var v = acc[i * (RN / 4u) + j / 4u][j % 4u] + bias;
             if (P.has_res != 0u) {
                 v += Res[o];
             }
@@ -174,3 +178,4 @@ fn main(@builtin(local_invocation_index) lid: u32,
         }
     }
 }
+

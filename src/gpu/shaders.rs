@@ -21,7 +21,10 @@ shader_table!(
     "common.wgsl",
     "conv2d.wgsl",
     "conv3d.wgsl",
+    "conv3d_pack.wgsl",
+    "conv3d_sg.wgsl",
     "convt3d.wgsl",
+    "convt3d_sg.wgsl",
     "elementwise.wgsl",
 );
 

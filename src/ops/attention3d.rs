@@ -162,7 +162,10 @@ impl Op for WindowAttention3d {
 
     fn scratch(&self, inputs: &[&[usize]]) -> Vec<usize> {
         match self.geo(inputs[0], inputs[1], inputs[2]) {
-            Ok(g) => vec![g.n * 3 * g.c * g.vox()],
+            Ok(g) => vec![
+                g.n * 3 * g.c * g.vox(),
+                super::conv3d::scratch_values(&Self::qkv_geo(&g)),
+            ],
             Err(_) => Vec::new(),
         }
     }
@@ -223,6 +226,7 @@ impl Op for WindowAttention3d {
             Some(io.inputs[2].buf),
             None,
             qkv,
+            io.scratch[1],
         )?;
         let total = g.n * g.nwin() * self.heads;
         let p = Params::new()
@@ -540,6 +544,22 @@ mod tests {
                 TOL,
             );
         }
+    }
+
+    /// With the portable qkv projection kernel.
+    #[test]
+    fn gpu_portable_kernel_matches_cpu() {
+        let op = WindowAttention3d::new(4, 4);
+        let wa = (3.0f32 / 32.0).sqrt() * 2.0;
+        crate::ops::conv3d::with_portable_kernels(|| {
+            check_op(
+                Case::new(op)
+                    .input(&[2, 32, 4, 5, 9], 1.0)
+                    .input(&[96, 32], wa)
+                    .input(&[96], 0.5),
+                TOL,
+            )
+        });
     }
 
     #[test]

@@ -14,7 +14,7 @@
 //! built. GPU: `shaders/conv3d.wgsl`, an implicit GEMM with register blocking (conv2d.wgsl's
 //! structure, K ordered tap-outer so the gather needs no divisions).
 
-use super::conv2d::{epilogue, gemm_into};
+use super::conv2d::epilogue;
 use super::{want_rank, Act};
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
@@ -193,6 +193,14 @@ impl Op for Conv3d {
         (outputs[0].iter().product::<usize>() * w[1] * w[2] * w[3] * w[4]) as u64
     }
 
+    /// The weights packed for the subgroup kernel.
+    fn scratch(&self, inputs: &[&[usize]]) -> Vec<usize> {
+        match Geo3::new(inputs[0], inputs[1], self.stride, self.pad) {
+            Ok(g) => vec![scratch_values(&g)],
+            Err(_) => Vec::new(),
+        }
+    }
+
     fn cpu(&self, inputs: &[&Tensor], outputs: &mut [Tensor]) {
         let g = Geo3::new(&inputs[0].shape, &inputs[1].shape, self.stride, self.pad)
             .expect("shapes checked at graph build");
@@ -231,16 +239,18 @@ impl Op for Conv3d {
             bias,
             res,
             io.outputs[0].buf,
+            io.scratch[0],
         )
     }
 }
 
-/// Tile of the implicit GEMM: (threads along Cout, threads along voxels, rows per thread,
-/// columns per thread, B-tile columns each thread loads). Narrow layers get narrow tiles so
-/// that the 8- and 16-channel convs of `dres1_att_` / `classif` don't waste most of a tile.
+/// Tile of the portable kernel (conv3d.wgsl `main`): (threads along Cout, threads along
+/// voxels, rows per thread, columns per thread, B-tile columns each thread loads). RM and RN
+/// are multiples of 4 (vec4 tiles). Narrow layers get narrow tiles so that the 8- and
+/// 16-channel convs of `dres1_att_` / `classif` don't waste most of a tile.
 pub(crate) fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
     if cout <= 8 {
-        (1, 128, 8, 2, 2)
+        (1, 64, 8, 4, 4)
     } else if cout <= 16 {
         (2, 64, 8, 4, 2)
     } else if cout <= 32 {
@@ -252,7 +262,52 @@ pub(crate) fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
     }
 }
 
-/// Record the conv3d kernel for geometry `g` (used by [`Conv3d`] and the attention's qkv).
+/// Output channels per invocation of the subgroup kernel (conv3d_sg.wgsl): one voxel per
+/// invocation, 64 invocations per workgroup.
+pub(crate) fn sg_rows(cout: usize) -> usize {
+    match cout {
+        0..=8 => 8,
+        9..=16 => 16,
+        _ => 32,
+    }
+}
+pub(crate) const SG_NT: usize = 64;
+
+thread_local! {
+    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Run `f` with the portable kernels forced (no subgroup kernels) for GPU programs compiled
+/// on this thread inside it: lets tests cover both kernels on one adapter.
+pub fn with_portable_kernels<R>(f: impl FnOnce() -> R) -> R {
+    FORCE_PORTABLE.with(|c| c.set(true));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    FORCE_PORTABLE.with(|c| c.set(false));
+    r.unwrap_or_else(|e| std::panic::resume_unwind(e))
+}
+
+/// Whether to use the subgroup kernels: the adapter has subgroups of at least 8 lanes, they
+/// are not disabled (`BICMP_PORTABLE_KERNELS=1`) and not forced off for this thread.
+pub(crate) fn use_subgroups(enc: &Encoder<'_>) -> bool {
+    let gpu = enc.gpu();
+    gpu.features.contains(wgpu::Features::SUBGROUP)
+        && gpu.info.subgroup_min_size >= 8
+        && !FORCE_PORTABLE.with(|c| c.get())
+        && std::env::var("BICMP_PORTABLE_KERNELS").map_or(true, |v| v != "1")
+}
+
+/// Padded Cout of the packed weights for the subgroup kernel (a multiple of its tile rows).
+pub(crate) fn packed_cout(cout: usize) -> usize {
+    cout.div_ceil(sg_rows(cout)) * sg_rows(cout)
+}
+
+/// Scratch values the conv3d dispatch needs for geometry `g` (the packed weights).
+pub(crate) fn scratch_values(g: &Geo3) -> usize {
+    g.cin * g.taps() * packed_cout(g.cout)
+}
+
+/// Record the conv3d kernel(s) for geometry `g` (used by [`Conv3d`] and the attention's qkv).
+/// `wp` is a scratch buffer of [`scratch_values`] values for the packed weights.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn dispatch_conv3d(
     enc: &mut Encoder<'_>,
@@ -263,21 +318,34 @@ pub(crate) fn dispatch_conv3d(
     bias: Option<BufRef>,
     res: Option<BufRef>,
     y: BufRef,
+    wp: BufRef,
 ) -> Result<()> {
-    const BK: usize = 8;
-    let (tm, tn, rm, rn, cpt) = tile_config(g.cout);
-    let (nt, bm, bn) = (tm * tn, tm * rm, tn * rn);
-    // The shader's load pattern assumes these (see LW/KSTEP/RPC in conv3d.wgsl).
-    debug_assert!(bn % cpt == 0 && nt % (bn / cpt) == 0 && BK % (nt / (bn / cpt)) == 0);
     let n_pix = g.out_vox();
-    let tiles_n = n_pix.div_ceil(bn);
-    let tiles = g.cout.div_ceil(bm) * tiles_n;
-    let k = Kernel::new("conv3d.wgsl", "main")
-        .define("TM", tm as i64)
-        .define("TN", tn as i64)
-        .define("RM", rm as i64)
-        .define("RN", rn as i64)
-        .define("CPT", cpt as i64);
+    let sg = use_subgroups(enc);
+    let coutp = packed_cout(g.cout);
+    let (kernel, tiles_n, tiles) = if sg {
+        let bm = sg_rows(g.cout);
+        let tiles_n = n_pix.div_ceil(SG_NT);
+        let k = Kernel::new("conv3d_sg.wgsl", "main")
+            .define("BM", bm as i64)
+            .define("NT", SG_NT as i64);
+        (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
+    } else {
+        const BK: usize = 8;
+        let (tm, tn, rm, rn, cpt) = tile_config(g.cout);
+        let (nt, bm, bn) = (tm * tn, tm * rm, tn * rn);
+        // The shader's load pattern assumes these (see LW/KSTEP/RPC in conv3d.wgsl).
+        debug_assert!(bn % cpt == 0 && nt % (bn / cpt) == 0 && BK % (nt / (bn / cpt)) == 0);
+        debug_assert!(rm % 4 == 0 && rn % 4 == 0);
+        let tiles_n = n_pix.div_ceil(bn);
+        let k = Kernel::new("conv3d.wgsl", "main")
+            .define("TM", tm as i64)
+            .define("TN", tn as i64)
+            .define("RM", rm as i64)
+            .define("RN", rn as i64)
+            .define("CPT", cpt as i64);
+        (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
+    };
     let p = Params::new()
         .u(g.cin)
         .u(g.d)
@@ -299,49 +367,128 @@ pub(crate) fn dispatch_conv3d(
         .u(act.code() as usize)
         .f(act.alpha())
         .u(bias.is_some() as usize)
-        .u(res.is_some() as usize);
+        .u(res.is_some() as usize)
+        .u(coutp);
+    let dummy = enc.dummy();
+    if sg {
+        let n = scratch_values(g);
+        let pp = Params::new().u(g.cin).u(g.cout).u(g.taps()).u(coutp).u(n);
+        enc.dispatch(
+            &Kernel::new("conv3d_pack.wgsl", "pack_conv"),
+            pp.words(),
+            &[w, wp],
+            grid(n.div_ceil(256) as u64)?,
+        )?;
+    }
     let mut wg = grid(tiles as u64)?;
     wg[2] = g.n as u32;
-    let dummy = enc.dummy();
     enc.dispatch(
-        &k,
+        &kernel,
         p.words(),
-        &[x, w, bias.unwrap_or(dummy), res.unwrap_or(dummy), y],
+        &[
+            x,
+            if sg { wp } else { w },
+            bias.unwrap_or(dummy),
+            res.unwrap_or(dummy),
+            y,
+        ],
         wg,
     )
 }
 
-/// Most f32 values an im2col band may hold (64 MiB).
-const COL_BUDGET: usize = 16 << 20;
+/// Target f32 values of one im2col band (1 MiB: the band and its gemm stay in a core's L2).
+/// Overridable with `BICMP_CONV3D_BAND` (values) for tuning.
+const BAND_VALUES: usize = 1 << 18;
+/// Bands handed to rayon at once (their outputs are buffered, then copied into place).
+const BANDS_PER_WAVE: usize = 32;
 
 /// y[b, co, :] = sum over taps and channels (no epilogue), for every image.
+///
+/// The output rows (od, oy) are cut into bands of a few rows; bands run in parallel, each
+/// gathering its own im2col matrix [Cin*taps, rows*Wo] and multiplying it by the weight with a
+/// single-threaded gemm, so the column matrix never leaves the core's cache (with one big
+/// im2col the small-Cout layers are memory bound). 1x1x1 stride-1 convs multiply bands of x
+/// directly.
 pub(crate) fn conv3d_cpu(g: &Geo3, x: &[f32], w: &[f32], y: &mut [f32]) {
+    let target = std::env::var("BICMP_CONV3D_BAND")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(BAND_VALUES);
+    conv3d_cpu_banded(g, x, w, y, target)
+}
+
+/// [`conv3d_cpu`] with bands of about `target` im2col values (at least one output row).
+fn conv3d_cpu_banded(g: &Geo3, x: &[f32], w: &[f32], y: &mut [f32], target: usize) {
     let k = g.cin * g.taps();
     let p = g.out_vox();
     let vin = g.cin * g.in_vox();
+    // A 1x1x1 stride-1 conv reads its column matrix straight from x (row stride D*H*W).
     let direct = g.taps() == 1 && g.s == 1 && g.p == 0;
     let rows_total = g.od * g.oh;
-    let rows = (COL_BUDGET / (k * g.ow).max(1)).clamp(1, rows_total);
-    let mut col = if direct {
-        Vec::new()
-    } else {
-        vec![0f32; k * rows * g.ow]
-    };
+    let rows = (target / (k * g.ow).max(1)).clamp(1, rows_total);
+    let bands: Vec<(usize, usize)> = (0..rows_total)
+        .step_by(rows)
+        .map(|r0| (r0, (r0 + rows).min(rows_total)))
+        .collect();
     for b in 0..g.n {
         let xb = &x[b * vin..(b + 1) * vin];
         let yb = &mut y[b * g.cout * p..(b + 1) * g.cout * p];
-        if direct {
-            gemm_into(yb, p, 0, g.cout, p, k, w, xb, p);
-            continue;
+        for wave in bands.chunks(BANDS_PER_WAVE) {
+            let outs: Vec<Vec<f32>> = wave
+                .par_iter()
+                .map_init(Vec::new, |col, &(r0, r1)| {
+                    let cols = (r1 - r0) * g.ow;
+                    let mut out = vec![0f32; g.cout * cols];
+                    if direct {
+                        let c0 = r0 * g.ow;
+                        gemm_serial(&mut out, g.cout, cols, k, w, &xb[c0..], p);
+                    } else {
+                        col.resize(k * cols, 0.0);
+                        im2col(g, xb, r0, r1, col);
+                        gemm_serial(&mut out, g.cout, cols, k, w, col, cols);
+                    }
+                    out
+                })
+                .collect();
+            for (&(r0, r1), out) in wave.iter().zip(outs) {
+                let cols = (r1 - r0) * g.ow;
+                for (co, row) in out.chunks_exact(cols).enumerate() {
+                    yb[co * p + r0 * g.ow..][..cols].copy_from_slice(row);
+                }
+            }
         }
-        let mut r0 = 0;
-        while r0 < rows_total {
-            let r1 = (r0 + rows).min(rows_total);
-            let cols = (r1 - r0) * g.ow;
-            im2col(g, xb, r0, r1, &mut col[..k * cols]);
-            gemm_into(yb, p, r0 * g.ow, g.cout, cols, k, w, &col[..k * cols], cols);
-            r0 = r1;
-        }
+    }
+}
+
+/// c[m, n] = a[m, k] * b[k, n] on the calling thread; row-major, `b` with row stride `b_rs`.
+fn gemm_serial(c: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32], b_rs: usize) {
+    assert!(a.len() >= m * k && b.len() >= (k.max(1) - 1) * b_rs + n && c.len() >= m * n);
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    // SAFETY: the bounds above cover every element gemm touches with these strides.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            k as isize,
+            b.as_ptr(),
+            1,
+            b_rs as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
     }
 }
 
@@ -351,7 +498,7 @@ fn im2col(g: &Geo3, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]) {
     let cols = (r1 - r0) * g.ow;
     let (s, p) = (g.s, g.p as isize);
     let taps = g.taps();
-    col.par_chunks_mut(cols).enumerate().for_each(|(kk, row)| {
+    for (kk, row) in col.chunks_exact_mut(cols).enumerate() {
         let ci = kk / taps;
         let t = kk % taps;
         let (a, bb, c) = (t / (g.kh * g.kw), (t / g.kw) % g.kh, t % g.kw);
@@ -367,16 +514,27 @@ fn im2col(g: &Geo3, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]) {
             }
             let line = (iz as usize * g.h + iy as usize) * g.w;
             let src = &vol[line..line + g.w];
-            for (ox, o) in out.iter_mut().enumerate() {
-                let ix = (ox * s) as isize + c as isize - p;
-                *o = if ix >= 0 && ix < g.w as isize {
-                    src[ix as usize]
-                } else {
-                    0.0
-                };
+            // ix = ox*s + c - p lies in [0, W) for ox in [lo, hi); zeros outside.
+            let sh = c as isize - p;
+            let lo = ((-sh).max(0) as usize).div_ceil(s).min(g.ow);
+            let hi = if (g.w as isize) - sh <= 0 {
+                0
+            } else {
+                (((g.w as isize - sh) as usize).div_ceil(s)).min(g.ow)
+            }
+            .max(lo);
+            out[..lo].fill(0.0);
+            out[hi..].fill(0.0);
+            let start = (lo * s) as isize + sh;
+            if s == 1 {
+                out[lo..hi].copy_from_slice(&src[start as usize..start as usize + (hi - lo)]);
+            } else {
+                for (j, o) in out[lo..hi].iter_mut().enumerate() {
+                    *o = src[start as usize + j * s];
+                }
             }
         }
-    });
+    }
 }
 
 /// A benchmark case: `build` makes a one-node graph at a network shape (input 0 a graph
@@ -577,18 +735,25 @@ pub(crate) mod tests {
         }
     }
 
-    /// The banded im2col path: a budget smaller than one output row still gives the full
-    /// result (bands of one row of Wo voxels).
+    /// The banding: bands of one output row (a budget smaller than a row), several waves of
+    /// bands (45 rows > BANDS_PER_WAVE), uneven last bands and one band for everything all give
+    /// the naive result.
     #[test]
     fn cpu_bands_cover_all_rows() {
         let mut rng = crate::ops::Rng::new(3);
-        let x = rng.tensor(&[1, 2, 3, 4, 5], 1.0);
+        let x = rng.tensor(&[2, 2, 5, 9, 5], 1.0);
         let wt = rng.tensor(&[3, 2, 3, 3, 3], 1.0);
+        let want = naive(&x, &wt, 1, 1);
         let g = Geo3::new(&x.shape, &wt.shape, 1, 1).unwrap();
-        let mut y = vec![0f32; 3 * g.out_vox()];
-        conv3d_cpu(&g, &x.data, &wt.data, &mut y);
-        let (err, max_ref) = max_err(&y, &naive(&x, &wt, 1, 1));
-        assert!(err <= 1e-5 * max_ref.max(1.0));
+        for target in [1, 54 * 2, 54 * 7, 1 << 30] {
+            let mut y = vec![0f32; 2 * 3 * g.out_vox()];
+            conv3d_cpu_banded(&g, &x.data, &wt.data, &mut y, target);
+            let (err, max_ref) = max_err(&y, &want);
+            assert!(
+                err <= 1e-5 * max_ref.max(1.0),
+                "band target {target}: {err:e}"
+            );
+        }
     }
 
     fn case(x: &[usize], w: &[usize], op: Conv3d) -> Case {
@@ -646,6 +811,38 @@ pub(crate) mod tests {
             (vec![1, 3, 1, 1, 1], vec![5, 3, 3, 3, 3], Conv3d::new(1, 1)),
         ] {
             check_op(case(&x, &w, op), TOL);
+        }
+    }
+
+    /// The portable kernel (conv3d.wgsl) on the same cases where the adapter would pick the
+    /// subgroup kernel (lavapipe does).
+    #[test]
+    fn gpu_portable_kernel_matches_cpu() {
+        for (x, w, op) in [
+            (vec![1, 3, 7, 9, 11], vec![7, 3, 3, 3, 3], Conv3d::new(1, 1)),
+            (vec![2, 9, 5, 6, 7], vec![13, 9, 3, 3, 3], Conv3d::new(2, 1)),
+            (
+                vec![1, 10, 6, 9, 13],
+                vec![20, 10, 3, 3, 3],
+                Conv3d::new(1, 1).with_bias().with_residual().act(Act::Relu),
+            ),
+            (
+                vec![1, 17, 7, 5, 11],
+                vec![33, 17, 3, 3, 3],
+                Conv3d::new(2, 1),
+            ),
+            (
+                vec![1, 20, 4, 7, 9],
+                vec![130, 20, 3, 3, 3],
+                Conv3d::new(1, 1),
+            ),
+            (
+                vec![2, 19, 3, 5, 7],
+                vec![37, 19, 1, 1, 1],
+                Conv3d::new(1, 0),
+            ),
+        ] {
+            with_portable_kernels(|| check_op(case(&x, &w, op), TOL));
         }
     }
 

@@ -12,7 +12,10 @@
 //! form as 8 parity sub-convolutions (an independent formulation of the same sum).
 
 use super::conv2d::{epilogue, gemm_into};
-use super::conv3d::{check_bias_res, input_count_msg, OpBench};
+use super::conv3d::{
+    check_bias_res, input_count_msg, packed_cout, sg_rows, tile_config, use_subgroups, OpBench,
+    SG_NT,
+};
 use super::{want_rank, Act};
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
@@ -151,19 +154,38 @@ impl Op for ConvTranspose3d {
         );
     }
 
+    /// The weights packed for the subgroup kernel.
+    fn scratch(&self, inputs: &[&[usize]]) -> Vec<usize> {
+        match GeoT::new(inputs[0], inputs[1]) {
+            Ok(g) => vec![27 * g.cin * packed_cout(g.cout)],
+            Err(_) => Vec::new(),
+        }
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let g = GeoT::new(&io.inputs[0].shape, &io.inputs[1].shape).map_err(crate::Error)?;
-        let (tm, tn, rm, rn, cpt) = super::conv3d::tile_config(g.cout);
-        let (bm, bn) = (tm * rm, tn * rn);
         let n_pix = g.in_vox();
-        let tiles_n = n_pix.div_ceil(bn);
-        let tiles = g.cout.div_ceil(bm) * tiles_n;
-        let k = Kernel::new("convt3d.wgsl", "main")
-            .define("TM", tm as i64)
-            .define("TN", tn as i64)
-            .define("RM", rm as i64)
-            .define("RN", rn as i64)
-            .define("CPT", cpt as i64);
+        let sg = use_subgroups(enc);
+        let coutp = packed_cout(g.cout);
+        let (kernel, tiles_n, tiles) = if sg {
+            let bm = sg_rows(g.cout);
+            let tiles_n = n_pix.div_ceil(SG_NT);
+            let k = Kernel::new("convt3d_sg.wgsl", "main")
+                .define("BM", bm as i64)
+                .define("NT", SG_NT as i64);
+            (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
+        } else {
+            let (tm, tn, rm, rn, cpt) = tile_config(g.cout);
+            let (bm, bn) = (tm * rm, tn * rn);
+            let tiles_n = n_pix.div_ceil(bn);
+            let k = Kernel::new("convt3d.wgsl", "main")
+                .define("TM", tm as i64)
+                .define("TN", tn as i64)
+                .define("RM", rm as i64)
+                .define("RN", rn as i64)
+                .define("CPT", cpt as i64);
+            (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
+        };
         let p = Params::new()
             .u(g.cin)
             .u(g.d)
@@ -176,29 +198,33 @@ impl Op for ConvTranspose3d {
             .u(self.act.code() as usize)
             .f(self.act.alpha())
             .u(self.bias as usize)
-            .u(self.residual as usize);
-        let bias = if self.bias {
-            io.inputs[2].buf
-        } else {
-            enc.dummy()
-        };
+            .u(self.residual as usize)
+            .u(coutp);
+        let dummy = enc.dummy();
+        let bias = if self.bias { io.inputs[2].buf } else { dummy };
         let res = if self.residual {
             io.inputs[2 + self.bias as usize].buf
         } else {
-            enc.dummy()
+            dummy
         };
+        let mut w = io.inputs[1].buf;
+        if sg {
+            let n = 27 * g.cin * coutp;
+            let pp = Params::new().u(g.cin).u(g.cout).u(27).u(coutp).u(n);
+            enc.dispatch(
+                &Kernel::new("conv3d_pack.wgsl", "pack_convt"),
+                pp.words(),
+                &[w, io.scratch[0]],
+                grid(n.div_ceil(256) as u64)?,
+            )?;
+            w = io.scratch[0];
+        }
         let mut wg = grid(tiles as u64)?;
         wg[2] = (g.n * 8) as u32;
         enc.dispatch(
-            &k,
+            &kernel,
             p.words(),
-            &[
-                io.inputs[0].buf,
-                io.inputs[1].buf,
-                bias,
-                res,
-                io.outputs[0].buf,
-            ],
+            &[io.inputs[0].buf, w, bias, res, io.outputs[0].buf],
             wg,
         )
     }
@@ -391,6 +417,23 @@ mod tests {
             (vec![1, 7, 1, 1, 1], 5, ConvTranspose3d::new()),
         ] {
             check_op(case(&x, cout, op), TOL);
+        }
+    }
+
+    /// The portable kernel (convt3d.wgsl) where the adapter would pick the subgroup kernel.
+    #[test]
+    fn gpu_portable_kernel_matches_cpu() {
+        for (x, cout, op) in [
+            (vec![1, 5, 2, 3, 7], 7, ConvTranspose3d::new()),
+            (vec![2, 9, 3, 5, 4], 13, ConvTranspose3d::new().with_bias()),
+            (
+                vec![1, 17, 4, 3, 5],
+                32,
+                ConvTranspose3d::new().with_residual().act(Act::Relu),
+            ),
+            (vec![2, 12, 3, 3, 3], 70, ConvTranspose3d::new().with_bias()),
+        ] {
+            crate::ops::conv3d::with_portable_kernels(|| check_op(case(&x, cout, op), TOL));
         }
     }
 
