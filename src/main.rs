@@ -1,7 +1,8 @@
 //! The `bicmp` command line. Thin: parses arguments and calls the library.
 //! Every failure prints one line `error: <message>` and exits with status 1.
 
-use clap::{Parser, Subcommand};
+use bicmp::graph::Backend;
+use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(
@@ -14,18 +15,107 @@ struct Cli {
     cmd: Cmd,
 }
 
+/// `--backend gpu|cpu`, shared by every command that computes.
+#[derive(Args, Clone)]
+struct BackendArg {
+    /// gpu: a real GPU if present, else lavapipe (BICMP_ADAPTER=<name> picks an adapter);
+    /// cpu: the plain reference implementation.
+    #[arg(long, default_value = "gpu", value_parser = ["gpu", "cpu"])]
+    backend: String,
+}
+
+#[allow(dead_code)] // used by the computing subcommands as they land
+impl BackendArg {
+    fn get(&self) -> bicmp::Result<Backend> {
+        Backend::from_name(&self.backend)
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
-    /// Placeholder until the engine lands.
-    Version,
+    /// Event files: info, convert, represent.
+    #[command(subcommand)]
+    Events(bicmp::events::cli::EventsCmd),
+    /// Frames: warp a left frame into the left event camera.
+    #[command(subcommand)]
+    Frame(bicmp::io::frame_cli::FrameCmd),
+    /// List the GPU adapters, the one bicmp would use, and its limits and features.
+    Info,
+    /// Benchmarks (GFLOP/s, GB/s) with the device named.
+    Bench(BenchArgs),
+    /// Metrics of predicted disparity PNGs against DSEC ground truth.
+    Eval(bicmp::eval::cli::EvalArgs),
+    Weights(bicmp::weights::cli::WeightsArgs),
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops).
+    #[arg(default_value = "ops")]
+    what: String,
+    /// gpu, cpu or both.
+    #[arg(long, default_value = "both", value_parser = ["gpu", "cpu", "both"])]
+    backend: String,
+    /// Only cases whose name contains this.
+    #[arg(long)]
+    filter: Option<String>,
+    /// Timed repetitions per case (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+}
+
+fn info() -> bicmp::Result<()> {
+    let all = bicmp::gpu::list_adapters();
+    println!("adapters found: {}", all.len());
+    for a in &all {
+        println!("  - {}", bicmp::gpu::describe(a));
+    }
+    match bicmp::gpu::Gpu::new() {
+        Ok(g) => print!("{}", g.report()),
+        Err(e) => println!("no GPU backend: {e}"),
+    }
+    println!("cpu backend: {} threads", rayon::current_num_threads());
+    Ok(())
+}
+
+fn bench(a: BenchArgs) -> bicmp::Result<()> {
+    let cases = match a.what.as_str() {
+        "ops" => bicmp::bench::op_cases(),
+        "ops2d" => bicmp::ops::bench2d::bench_cases(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use ops or ops2d)"),
+    };
+    let mut backends = Vec::new();
+    if a.backend == "gpu" || a.backend == "both" {
+        backends.push(Backend::from_name("gpu")?);
+    }
+    if a.backend == "cpu" || a.backend == "both" {
+        backends.push(Backend::Cpu);
+    }
+    for b in &backends {
+        println!("backend: {}", b.describe());
+        bicmp::bench::print_header();
+        for c in &cases {
+            if a.filter
+                .as_ref()
+                .is_some_and(|f| !c.name.contains(f.as_str()))
+            {
+                continue;
+            }
+            let r = bicmp::bench::run_case(b, c, 1, a.reps.max(1))?;
+            bicmp::bench::print_row(&r);
+        }
+    }
+    Ok(())
 }
 
 fn run(cli: Cli) -> bicmp::Result<()> {
     match cli.cmd {
-        Cmd::Version => {
-            println!("bicmp {}", env!("CARGO_PKG_VERSION"));
-            Ok(())
-        }
+        Cmd::Events(c) => bicmp::events::cli::run(c),
+        Cmd::Frame(c) => bicmp::io::frame_cli::run(c),
+        Cmd::Info => info(),
+        Cmd::Bench(a) => bench(a),
+        Cmd::Eval(args) => bicmp::eval::cli::run(&args),
+        Cmd::Weights(a) => bicmp::weights::cli::run(a),
     }
 }
 

@@ -1,6 +1,8 @@
 //! File outputs. Every output is written whole or not at all: to a temporary file in the
 //! same directory, then renamed over the destination.
 
+pub mod export;
+
 use crate::error::{Context, Result};
 use std::path::{Path, PathBuf};
 
@@ -45,3 +47,7 @@ pub fn atomic_write_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -
         )
     })
 }
+
+pub mod calib;
+pub mod frame_cli;
+pub mod frames;

@@ -2,17 +2,28 @@
 //! and tests against the CPU reference through the shared [`harness`].
 
 pub mod attention3d;
+pub mod bench2d;
+pub mod concat;
 pub mod conv2d;
 pub mod conv3d;
 pub mod convt3d;
 pub mod elementwise;
 pub mod harness;
+pub mod norm;
+pub mod permute;
+pub mod resize;
+pub mod softmax;
 
 pub use attention3d::WindowAttention3d;
+pub use concat::{Concat, Slice};
 pub use conv2d::Conv2d;
 pub use conv3d::Conv3d;
 pub use convt3d::ConvTranspose3d;
-pub use elementwise::Unary;
+pub use elementwise::{Affine, BinOp, Binary, Unary};
+pub use norm::{fold_bn, BatchNorm, InstanceNorm};
+pub use permute::Permute;
+pub use resize::{AvgPool2, BilinearAC, Upsample2Nearest};
+pub use softmax::{ChannelSoftmax, SoftmaxWeightedSum};
 
 /// Activations used by the network (applied in conv epilogues and as standalone ops).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -65,6 +76,20 @@ impl Act {
             }
             Act::Tanh => (x as f64).tanh() as f32,
             Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
+        }
+    }
+    /// `apply` over a slice, with the activation chosen once outside the loop so that the
+    /// piecewise-linear ones compile to branch-free vector code (a sign branch per value
+    /// mispredicts on real data: ~10x slower). Same results as `apply`.
+    pub fn apply_slice(self, y: &mut [f32]) {
+        match self {
+            Act::None => {}
+            Act::Relu => y.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Act::LeakyRelu(a) => y.iter_mut().for_each(|v| {
+                let x = *v;
+                *v = if x >= 0.0 { x } else { x * a };
+            }),
+            _ => y.iter_mut().for_each(|v| *v = self.apply(*v)),
         }
     }
 }
