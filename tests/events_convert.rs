@@ -67,7 +67,10 @@ fn dsec_text_output_is_absolute_seconds() {
 fn written_h5_has_dsec_layout_and_windows() {
     let d = tmpdir("h5win");
     let out = d.join("e.h5");
-    convert(&data("dsec-mini/test/synth_00_a/events/right/events.h5"), &out);
+    convert(
+        &data("dsec-mini/test/synth_00_a/events/right/events.h5"),
+        &out,
+    );
     let mut a = events::open(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
     let mut b = events::open(&out).unwrap();
     for t in [49599402840i64, 49599502840] {
@@ -77,7 +80,9 @@ fn written_h5_has_dsec_layout_and_windows() {
         );
     }
     // ms_to_idx equals the original (same np.unique/cumsum rule).
-    let fa = bicmp::events::dsec::open_h5(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
+    let fa =
+        bicmp::events::dsec::open_h5(&data("dsec-mini/test/synth_00_a/events/right/events.h5"))
+            .unwrap();
     let fb = bicmp::events::dsec::open_h5(&out).unwrap();
     let ma: Vec<u64> = fa
         .dataset("/ms_to_idx")
@@ -359,7 +364,9 @@ fn cli_info_represent_convert_warp() {
         .args(["events", "represent", "--events"])
         .arg(data("dsec-mini/test/synth_00_a/events/right/events.h5"))
         .arg("--rectify-map")
-        .arg(data("dsec-mini/test/synth_00_a/events/right/rectify_map.h5"))
+        .arg(data(
+            "dsec-mini/test/synth_00_a/events/right/rectify_map.h5",
+        ))
         .args(["--t-us", "49599502840", "--timings", "--out"])
         .arg(&out)
         .output()
@@ -387,16 +394,23 @@ fn cli_info_represent_convert_warp() {
     let w = d.join("w.png");
     let o = bin()
         .args(["frame", "warp", "--frame"])
-        .arg(data("dsec-mini/test/synth_00_a/images/left/rectified/000002.png"))
+        .arg(data(
+            "dsec-mini/test/synth_00_a/images/left/rectified/000002.png",
+        ))
         .arg("--calib")
-        .arg(data("dsec-mini/test/synth_00_a/calibration/cam_to_cam.yaml"))
+        .arg(data(
+            "dsec-mini/test/synth_00_a/calibration/cam_to_cam.yaml",
+        ))
         .arg("--out")
         .arg(&w)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let a = bicmp::io::frames::load_frame(&w).unwrap();
-    let b = bicmp::io::frames::load_frame(&data("dsec-mini/test/synth_00_a/images/warp_left/000002.png")).unwrap();
+    let b = bicmp::io::frames::load_frame(&data(
+        "dsec-mini/test/synth_00_a/images/warp_left/000002.png",
+    ))
+    .unwrap();
     assert!(a == b);
 
     let o = bin()

@@ -160,8 +160,12 @@ fn full_evt3_from_shared() {
 
 #[test]
 fn dsec_windows_match_the_official_slicer() {
-    let mut r = dsec::DsecReader::open(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
-    let map = dsec::load_rectify_map(&data("dsec-mini/test/synth_00_a/events/right/rectify_map.h5")).unwrap();
+    let mut r =
+        dsec::DsecReader::open(&data("dsec-mini/test/synth_00_a/events/right/events.h5")).unwrap();
+    let map = dsec::load_rectify_map(&data(
+        "dsec-mini/test/synth_00_a/events/right/rectify_map.h5",
+    ))
+    .unwrap();
     assert_eq!((map.width, map.height), (640, 480));
     assert_eq!(map.get(0, 0), (2.959942102432251, -3.2714450359344482));
     assert_eq!(map.get(320, 240), (327.3951721191406, 238.29644775390625));

@@ -15,7 +15,10 @@ const H_README: [[f64; 3]; 3] = [
 ];
 
 fn cal() -> calib::Calibration {
-    calib::load_cam_to_cam(&data("dsec-mini/test/synth_00_a/calibration/cam_to_cam.yaml")).unwrap()
+    calib::load_cam_to_cam(&data(
+        "dsec-mini/test/synth_00_a/calibration/cam_to_cam.yaml",
+    ))
+    .unwrap()
 }
 
 #[test]
@@ -93,7 +96,10 @@ fn warp_reproduces_warp_left_000004_from_shared() {
         eprintln!("SKIP warp_reproduces_warp_left_000004_from_shared: fixtures not found (set BICMP_SHARED)");
         return;
     };
-    check_warp(&src, &data("dsec-mini/test/synth_00_a/images/warp_left/000004.png"));
+    check_warp(
+        &src,
+        &data("dsec-mini/test/synth_00_a/images/warp_left/000004.png"),
+    );
 }
 
 #[test]

@@ -6,8 +6,9 @@
 //! Skipped (with a message) when the reference file is absent.
 
 use bicmp::graph::{Backend, CompileOptions, Graph, Program, TensorId};
-use bicmp::ops::{Act, Conv3d, ConvTranspose3d, WindowAttention3d};
+use bicmp::ops::{fold_bn, Act, Conv3d, ConvTranspose3d, WindowAttention3d};
 use bicmp::tensor::{diff, get_f32, read_safetensors, RawTensor};
+use bicmp::weights::{expected_key, seeded::seeded_tensor};
 use bicmp::Tensor;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -25,91 +26,28 @@ fn reference() -> Option<BTreeMap<String, RawTensor>> {
 }
 
 // ---- seeded weights -------------------------------------------------------------------------
-// The generator of reference/manifest.json ("weight_generator"), for the keys used here.
 
-fn fnv1a64(s: &str) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for b in s.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
+/// A seeded reference weight (bicmp::weights generator) with its shape from the key manifest.
+fn seeded(key: &str) -> Tensor {
+    let ek = expected_key(key).unwrap_or_else(|| panic!("'{key}' is not a state-dict key"));
+    seeded_tensor(key, &ek.shape)
 }
 
-fn seeded(key: &str, shape: &[usize]) -> Tensor {
-    let seed = fnv1a64(key);
-    let n: usize = shape.iter().product();
-    let fan_in = n / shape[0];
-    let data = (0..n as u64)
-        .map(|i| {
-            let mut z = seed ^ i.wrapping_mul(0x9E3779B97F4A7C15);
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-            z ^= z >> 31;
-            let u = (z >> 40) as f64 / (1u64 << 24) as f64;
-            let s = 2.0 * u - 1.0;
-            let v = if key.ends_with("running_mean") {
-                0.1 * s
-            } else if key.ends_with("running_var") {
-                1.0 + 0.5 * u
-            } else if shape.len() >= 2 {
-                s * (3.0 / fan_in as f64).sqrt()
-            } else if key.ends_with("weight") {
-                1.0 + 0.1 * s
-            } else {
-                0.1 * s
-            };
-            v as f32
-        })
-        .collect();
-    Tensor {
-        shape: shape.to_vec(),
-        data,
-    }
-}
-
-#[test]
-fn seeded_generator_matches_manifest_self_check() {
-    // reference/manifest.json weight_generator.self_check: first values, bit-exact.
-    let t = seeded("stereo_matching_net.dres0.0.0.weight", &[32, 32, 3, 3, 3]);
-    let bits: Vec<u32> = t.data[..4].iter().map(|v| v.to_bits()).collect();
-    assert_eq!(bits, [0xbc89a90a, 0x3d507b9e, 0xbcdf6588, 0xbd208e23]);
-    let sum: f64 = t.data.iter().map(|&v| v as f64).sum();
-    assert!((sum - 4.490543573072188).abs() < 1e-9, "{sum}");
-    let t = seeded("stereo_matching_net.dres0.0.1.running_var", &[32]);
-    assert_eq!(t.data[0].to_bits(), 0x3fb12a12);
-    let t = seeded("stereo_matching_net.dres0.0.1.weight", &[32]);
-    assert_eq!(t.data[0].to_bits(), 0x3f6830d2);
-}
-
-/// BatchNorm3d (eval, eps 1e-5) folded into the preceding conv: per output channel
-/// `scale = gamma / sqrt(var + eps)`, `w' = w * scale`, `b' = beta - mean * scale`.
+/// A `convbn_3d` / ConvTranspose3d weight with its BatchNorm3d `bn` folded in (eps 1e-5).
 /// `cout_axis` is 0 for Conv3d weights [Cout, Cin, ...] and 1 for ConvTranspose3d [Cin, Cout, ...].
-fn fold_bn(w: &Tensor, bn: &str, cout_axis: usize) -> (Tensor, Tensor) {
-    let cout = w.shape[cout_axis];
-    let g = seeded(&format!("{bn}.weight"), &[cout]);
-    let beta = seeded(&format!("{bn}.bias"), &[cout]);
-    let mean = seeded(&format!("{bn}.running_mean"), &[cout]);
-    let var = seeded(&format!("{bn}.running_var"), &[cout]);
-    let scale: Vec<f64> = (0..cout)
-        .map(|c| g.data[c] as f64 / (var.data[c] as f64 + 1e-5).sqrt())
-        .collect();
-    let inner: usize = w.shape[cout_axis + 1..].iter().product();
-    let mut wf = w.clone();
-    for (i, v) in wf.data.iter_mut().enumerate() {
-        let c = (i / inner) % cout;
-        *v = (*v as f64 * scale[c]) as f32;
-    }
-    let b = (0..cout)
-        .map(|c| (beta.data[c] as f64 - mean.data[c] as f64 * scale[c]) as f32)
-        .collect();
-    (
-        wf,
-        Tensor {
-            shape: vec![cout],
-            data: b,
-        },
+fn folded(w: &str, bn: &str, cout_axis: usize) -> (Tensor, Tensor) {
+    let p = |s: &str| seeded(&format!("{bn}.{s}"));
+    fold_bn(
+        &seeded(w),
+        None,
+        &p("weight"),
+        &p("bias"),
+        &p("running_mean"),
+        &p("running_var"),
+        1e-5,
+        cout_axis,
     )
+    .unwrap()
 }
 
 // ---- graph building ----------------------------------------------------------------------------
@@ -127,9 +65,8 @@ fn convbn(
     res: Option<TensorId>,
     act: Act,
 ) -> TensorId {
-    let cin = g.shape(x)[1];
-    let w = seeded(&format!("{name}.0.weight"), &[cout, cin, k, k, k]);
-    let (w, b) = fold_bn(&w, &format!("{name}.1"), 0);
+    let (w, b) = folded(&format!("{name}.0.weight"), &format!("{name}.1"), 0);
+    assert_eq!(w.shape, [cout, g.shape(x)[1], k, k, k], "{name}");
     let wid = g.constant(&format!("{name}.w"), w);
     let bid = g.constant(&format!("{name}.b"), b);
     let mut op = Conv3d::new(s, k / 2).with_bias().act(act);
@@ -150,9 +87,8 @@ fn convtbn(
     res: Option<TensorId>,
     act: Act,
 ) -> TensorId {
-    let cin = g.shape(x)[1];
-    let w = seeded(&format!("{name}.0.weight"), &[cin, cout, 3, 3, 3]);
-    let (w, b) = fold_bn(&w, &format!("{name}.1"), 1);
+    let (w, b) = folded(&format!("{name}.0.weight"), &format!("{name}.1"), 1);
+    assert_eq!(w.shape, [g.shape(x)[1], cout, 3, 3, 3], "{name}");
     let wid = g.constant(&format!("{name}.w"), w);
     let bid = g.constant(&format!("{name}.b"), b);
     let mut op = ConvTranspose3d::new().with_bias().act(act);
@@ -166,12 +102,8 @@ fn convtbn(
 
 /// attention_block: the window attention, then final1x1 (Conv3d 1x1x1 with bias).
 fn attention(g: &mut Graph, name: &str, x: TensorId) -> TensorId {
-    let c = g.shape(x)[1];
-    let qw = g.constant(
-        "qkv.w",
-        seeded(&format!("{name}.qkv_3d.weight"), &[3 * c, c]),
-    );
-    let qb = g.constant("qkv.b", seeded(&format!("{name}.qkv_3d.bias"), &[3 * c]));
+    let qw = g.constant("qkv.w", seeded(&format!("{name}.qkv_3d.weight")));
+    let qb = g.constant("qkv.b", seeded(&format!("{name}.qkv_3d.bias")));
     let a = g
         .op1(
             &format!("{name}.attn"),
@@ -179,11 +111,8 @@ fn attention(g: &mut Graph, name: &str, x: TensorId) -> TensorId {
             &[x, qw, qb],
         )
         .unwrap();
-    let fw = g.constant(
-        "final.w",
-        seeded(&format!("{name}.final1x1.weight"), &[c, c, 1, 1, 1]),
-    );
-    let fb = g.constant("final.b", seeded(&format!("{name}.final1x1.bias"), &[c]));
+    let fw = g.constant("final.w", seeded(&format!("{name}.final1x1.weight")));
+    let fb = g.constant("final.b", seeded(&format!("{name}.final1x1.bias")));
     g.op1(name, Conv3d::new(1, 0).with_bias(), &[a, fw, fb])
         .unwrap()
 }

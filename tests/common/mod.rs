@@ -292,7 +292,6 @@ pub fn checkpoint(pkl: Vec<u8>, storages: &[(&str, Vec<u8>)]) -> Vec<u8> {
     zip_checkpoint("archive", &recs)
 }
 
-
 pub fn bicmp() -> std::process::Command {
     let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_bicmp"));
     c.env("XDG_RUNTIME_DIR", "/tmp");
