@@ -20,9 +20,15 @@ macro_rules! shader_table {
 }
 
 shader_table!(
+    "attention3d.wgsl",
     "common.wgsl",
     "concat.wgsl",
     "conv2d.wgsl",
+    "conv3d.wgsl",
+    "conv3d_pack.wgsl",
+    "conv3d_sg.wgsl",
+    "convt3d.wgsl",
+    "convt3d_sg.wgsl",
     "elementwise.wgsl",
     "norm.wgsl",
     "permute.wgsl",

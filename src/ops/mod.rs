@@ -1,10 +1,13 @@
 //! Operations. One file per op (family): parameters, shape rule, CPU reference, GPU dispatch
 //! and tests against the CPU reference through the shared [`harness`].
 
+pub mod attention3d;
 pub mod bench2d;
 pub mod concat;
 pub mod conv2d;
+pub mod conv3d;
 pub mod convex;
+pub mod convt3d;
 pub mod elementwise;
 pub mod gru;
 pub mod gwc;
@@ -15,9 +18,12 @@ pub mod permute;
 pub mod resize;
 pub mod softmax;
 
+pub use attention3d::WindowAttention3d;
 pub use concat::{Concat, Slice};
 pub use conv2d::Conv2d;
+pub use conv3d::Conv3d;
 pub use convex::ConvexUp;
+pub use convt3d::ConvTranspose3d;
 pub use elementwise::{Affine, BinOp, Binary, Unary};
 pub use gru::{GruRh, GruUpdate};
 pub use gwc::Gwc;
