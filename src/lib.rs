@@ -19,3 +19,4 @@ pub mod weights;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;
+pub mod model;

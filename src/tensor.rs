@@ -338,9 +338,18 @@ impl RawTensor {
     }
 }
 
-/// Read every tensor of a safetensors file. Errors name the file.
+/// Read every tensor of a safetensors file (zstd-compressed when the name ends in `.zst`).
+/// Errors name the file.
 pub fn read_safetensors(path: &Path) -> Result<BTreeMap<String, RawTensor>> {
-    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+    let mut bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+    if path.extension().is_some_and(|e| e == "zst") {
+        let mut out = Vec::new();
+        let mut dec = ruzstd::decoding::StreamingDecoder::new(bytes.as_slice())
+            .map_err(|e| err!("{}: not a zstd file ({e})", path.display()))?;
+        std::io::Read::read_to_end(&mut dec, &mut out)
+            .map_err(|e| err!("{}: corrupt zstd data ({e})", path.display()))?;
+        bytes = out;
+    }
     parse_safetensors(&bytes).map_err(|e| e.context(path.display()))
 }
 
