@@ -42,8 +42,15 @@ fn sigmoid_(x: f32) -> f32 {
     return 1.0 / (1.0 + exp(-x));
 }
 
+// x * tanh(softplus(x)) with one exp: tanh(ln(1 + e)) = n / (n + 2), n = e (e + 2),
+// e = exp(x); above PyTorch's softplus threshold (20) tanh(x) rounds to 1.
 fn mish_(x: f32) -> f32 {
-    return x * tanh_(softplus_(x));
+    if (x > 20.0) {
+        return x;
+    }
+    let e = exp(x);
+    let n = e * (e + 2.0);
+    return x * (n / (n + 2.0));
 }
 
 // Activation codes (ops::Act::code): 0 none, 1 relu, 2 leaky relu (slope alpha), 3 mish,

@@ -213,3 +213,113 @@ pub fn print_row(r: &BenchResult) {
         r.timer
     );
 }
+
+/// End-to-end forward timing of the network at `h x w` on `backend`, with a per-stage
+/// breakdown from one profiled run and the memory plan's activation peak.
+pub struct ModelBench {
+    pub backend: String,
+    pub height: usize,
+    pub width: usize,
+    pub compile_s: f64,
+    pub times_s: Vec<f64>,
+    pub stages: Vec<(String, f64, u64)>,
+    pub activation_bytes: u64,
+    pub live_peak_bytes: u64,
+    pub constant_bytes: u64,
+    pub gmac: f64,
+    pub dispatches: usize,
+}
+
+pub fn run_model(backend: &Backend, weights: &crate::weights::Weights, h: usize, w: usize, reps: usize) -> Result<ModelBench> {
+    use crate::model::{stage_of, Inputs, Model, ModelOptions, Runner};
+    let t = Instant::now();
+    let model = Model::build(weights, h, w, &ModelOptions::default())?;
+    let gmac = model.graph.macs() as f64 / 1e9;
+    let mut runner = Runner::new(backend, model)?;
+    let compile_s = t.elapsed().as_secs_f64();
+    let mut rng = Rng::new(3);
+    let inputs = Inputs {
+        image: rng.tensor(&[1, 3, h, w], 1.0),
+        event_stack: Tensor {
+            shape: vec![1, 1, h, w, 1, 10],
+            data: (0..h * w * 10).map(|_| (rng.below(3) as f32) - 1.0).collect(),
+        },
+        event_voxel: rng.tensor(&[1, 5, h, w], 1.0),
+    };
+    runner.run(&inputs)?; // warm-up (pipelines, caches)
+    let mut times_s = Vec::new();
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        runner.run(&inputs)?;
+        times_s.push(t.elapsed().as_secs_f64());
+    }
+    let per_node = runner.program.profile()?;
+    let g = runner.program.graph();
+    let mut stages: Vec<(String, f64, u64)> = Vec::new();
+    for (n, &s) in g.nodes.iter().zip(&per_node) {
+        let st = stage_of(&n.name).to_string();
+        let macs = g.node_macs(n);
+        match stages.iter_mut().find(|(name, _, _)| *name == st) {
+            Some(e) => {
+                e.1 += s;
+                e.2 += macs;
+            }
+            None => stages.push((st, s, macs)),
+        }
+    }
+    let st = runner.program.stats();
+    Ok(ModelBench {
+        backend: backend.describe(),
+        height: h,
+        width: w,
+        compile_s,
+        times_s,
+        stages,
+        activation_bytes: st.activation_bytes,
+        live_peak_bytes: st.live_peak_bytes,
+        constant_bytes: st.constant_bytes,
+        gmac,
+        dispatches: st.dispatches,
+    })
+}
+
+impl ModelBench {
+    pub fn median(&self) -> f64 {
+        let mut t = self.times_s.clone();
+        t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        t[t.len() / 2]
+    }
+    pub fn print(&self) {
+        use crate::gpu::fmt_bytes;
+        let med = self.median();
+        println!("model {}x{} on {}", self.height, self.width, self.backend);
+        println!(
+            "  forward: median {:.3} s over {} runs (min {:.3} s), {:.1} GMAC -> {:.1} GFLOP/s; build+compile {:.2} s",
+            med,
+            self.times_s.len(),
+            self.times_s.iter().cloned().fold(f64::INFINITY, f64::min),
+            self.gmac,
+            2.0 * self.gmac / med,
+            self.compile_s
+        );
+        println!(
+            "  memory: activations {} (memory plan; live peak {}), weights {}, {} dispatches",
+            fmt_bytes(self.activation_bytes),
+            fmt_bytes(self.live_peak_bytes),
+            fmt_bytes(self.constant_bytes),
+            self.dispatches
+        );
+        let total: f64 = self.stages.iter().map(|s| s.1).sum();
+        println!("  per stage (one profiled run, {:.3} s in total):", total);
+        for (name, s, macs) in &self.stages {
+            println!(
+                "    {:<34} {:>9.1} ms {:>5.1}% {:>8.1} GMAC {:>7.1} GFLOP/s",
+                name,
+                s * 1e3,
+                100.0 * s / total.max(1e-12),
+                *macs as f64 / 1e9,
+                2.0 * *macs as f64 / 1e9 / s.max(1e-12)
+            );
+        }
+    }
+}

@@ -50,8 +50,9 @@ enum Cmd {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops),
-    /// `stereo` (gwc volumes, disparity pyramids, lookups, convex upsampling, GRU gates).
+    /// What to benchmark: `model` (the whole forward pass, per stage), `ops` (the dominant
+    /// convolutions), `ops2d` (the 2-D memory-bound ops), `stereo` (gwc volumes, disparity
+    /// pyramids, lookups, convex upsampling, GRU gates).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -63,6 +64,15 @@ struct BenchArgs {
     /// Timed repetitions per case (the median is reported).
     #[arg(long, default_value_t = 5)]
     reps: usize,
+    /// `model`: input height.
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    /// `model`: input width.
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    /// `model`: weights file (default: the seeded weights; timings don't depend on values).
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
 }
 
 fn info() -> bicmp::Result<()> {
@@ -80,6 +90,23 @@ fn info() -> bicmp::Result<()> {
 }
 
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
+    let mut backends = Vec::new();
+    if a.backend == "gpu" || a.backend == "both" {
+        backends.push(Backend::from_name("gpu")?);
+    }
+    if a.backend == "cpu" || a.backend == "both" {
+        backends.push(Backend::Cpu);
+    }
+    if a.what == "model" {
+        let w = match &a.weights {
+            Some(p) => bicmp::weights::Weights::load(p)?,
+            None => bicmp::weights::Weights::seeded(),
+        };
+        for b in &backends {
+            bicmp::bench::run_model(b, &w, a.height, a.width, a.reps)?.print();
+        }
+        return Ok(());
+    }
     let cases = match a.what.as_str() {
         "ops" => bicmp::bench::op_cases(),
         "ops2d" => bicmp::ops::bench2d::bench_cases(),
@@ -89,15 +116,8 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
             .chain(bicmp::ops::convex::bench_cases())
             .chain(bicmp::ops::gru::bench_cases())
             .collect(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use ops, ops2d or stereo)"),
+        other => bicmp::bail!("unknown benchmark '{other}' (use model, ops, ops2d or stereo)"),
     };
-    let mut backends = Vec::new();
-    if a.backend == "gpu" || a.backend == "both" {
-        backends.push(Backend::from_name("gpu")?);
-    }
-    if a.backend == "cpu" || a.backend == "both" {
-        backends.push(Backend::Cpu);
-    }
     for b in &backends {
         println!("backend: {}", b.describe());
         bicmp::bench::print_header();

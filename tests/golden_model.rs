@@ -154,3 +154,13 @@ fn lean_graph_gives_the_same_disparity() {
     let d = diff(&da.data, &r["output.disparity"].to_f32().data);
     assert!(d.rel_l2 <= 5e-6 && d.max_abs <= 5e-4, "{d}");
 }
+
+#[test]
+#[ignore]
+fn print_node_names() {
+    let w = Weights::seeded();
+    let m = Model::build(&w, 64, 64, &ModelOptions::default()).unwrap();
+    for n in &m.graph.nodes {
+        println!("{}", n.name);
+    }
+}

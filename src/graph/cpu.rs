@@ -28,6 +28,8 @@ pub struct CpuRun {
     pub values: HashMap<TensorId, Tensor>,
     /// Largest sum of live activation bytes seen during the run.
     pub peak_bytes: u64,
+    /// Wall-clock seconds of every node.
+    pub node_seconds: Vec<f64>,
 }
 
 /// Run the graph on the CPU. `observe(node_index, outputs)` is called after every node (debug
@@ -58,7 +60,9 @@ pub fn run(
         live += info.bytes();
         vals.insert(id, t.clone());
     }
+    let mut node_seconds = Vec::with_capacity(g.nodes.len());
     for (ni, node) in g.nodes.iter().enumerate() {
+        let t0 = std::time::Instant::now();
         let mut outs: Vec<Tensor> = node
             .outputs
             .iter()
@@ -77,6 +81,7 @@ pub fn run(
                 .collect();
             node.op.cpu(&ins, &mut outs);
         }
+        node_seconds.push(t0.elapsed().as_secs_f64());
         for (&o, t) in node.outputs.iter().zip(outs) {
             live += g.tensors[o.idx()].bytes();
             vals.insert(o, t);
@@ -98,5 +103,6 @@ pub fn run(
     Ok(CpuRun {
         values: vals,
         peak_bytes: peak,
+        node_seconds,
     })
 }

@@ -202,6 +202,20 @@ impl Program {
         }
     }
 
+    /// Run once and time every node (GPU: timestamp queries where available, one pass per
+    /// node; CPU: wall clock). Returns seconds per node, in graph order.
+    pub fn profile(&mut self) -> Result<Vec<f64>> {
+        match &mut self.inner {
+            Inner::Cpu { inputs, values, peak } => {
+                let r = super::cpu::run(&self.graph, inputs, &self.keep, None)?;
+                *values = r.values;
+                *peak = r.peak_bytes;
+                Ok(r.node_seconds)
+            }
+            Inner::Gpu(p) => p.profile(),
+        }
+    }
+
     /// Read an output (or kept) tensor after a run.
     pub fn read(&self, id: TensorId) -> Result<Tensor> {
         let shape = self.graph.shape(id).to_vec();

@@ -78,9 +78,16 @@ impl Act {
                 }
             }
             Act::Mish => {
+                // x * tanh(softplus(x)) with one exp: tanh(ln(1 + e)) = n / (n + 2),
+                // n = e (e + 2), e = exp(x); softplus(x) = x above the threshold 20, where
+                // tanh(x) rounds to 1 in f32.
+                if x > 20.0 {
+                    return x;
+                }
                 let xd = x as f64;
-                let sp = if x > 20.0 { xd } else { xd.exp().ln_1p() };
-                (xd * sp.tanh()) as f32
+                let e = xd.exp();
+                let n = e * (e + 2.0);
+                (xd * (n / (n + 2.0))) as f32
             }
             Act::Tanh => (x as f64).tanh() as f32,
             Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
