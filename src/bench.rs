@@ -230,7 +230,13 @@ pub struct ModelBench {
     pub dispatches: usize,
 }
 
-pub fn run_model(backend: &Backend, weights: &crate::weights::Weights, h: usize, w: usize, reps: usize) -> Result<ModelBench> {
+pub fn run_model(
+    backend: &Backend,
+    weights: &crate::weights::Weights,
+    h: usize,
+    w: usize,
+    reps: usize,
+) -> Result<ModelBench> {
     use crate::model::{stage_of, Inputs, Model, ModelOptions, Runner};
     let t = Instant::now();
     let model = Model::build(weights, h, w, &ModelOptions::default())?;
@@ -242,7 +248,9 @@ pub fn run_model(backend: &Backend, weights: &crate::weights::Weights, h: usize,
         image: rng.tensor(&[1, 3, h, w], 1.0),
         event_stack: Tensor {
             shape: vec![1, 1, h, w, 1, 10],
-            data: (0..h * w * 10).map(|_| (rng.below(3) as f32) - 1.0).collect(),
+            data: (0..h * w * 10)
+                .map(|_| (rng.below(3) as f32) - 1.0)
+                .collect(),
         },
         event_voxel: rng.tensor(&[1, 5, h, w], 1.0),
     };

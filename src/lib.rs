@@ -6,17 +6,18 @@
 //! WGSL dispatch), `model` (the network from named weights), `weights`, `events`, `io`, `eval`.
 
 pub mod bench;
+pub mod cli;
 pub mod error;
 pub mod eval;
 pub mod events;
 pub mod gpu;
 pub mod graph;
 pub mod io;
-
+pub mod model;
 pub mod ops;
+pub mod pipeline;
 pub mod tensor;
 pub mod weights;
 
 pub use error::{Error, Result};
 pub use tensor::Tensor;
-pub mod model;

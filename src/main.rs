@@ -46,6 +46,10 @@ enum Cmd {
     /// Metrics of predicted disparity PNGs against DSEC ground truth.
     Eval(bicmp::eval::cli::EvalArgs),
     Weights(bicmp::weights::cli::WeightsArgs),
+    /// Run the network on tensors from a safetensors file (compare with a PyTorch dump).
+    RunTensors(bicmp::cli::RunTensorsArgs),
+    /// The whole pipeline from files: frame warp, event representations, network, export.
+    Infer(bicmp::cli::InferArgs),
 }
 
 #[derive(Args)]
@@ -143,6 +147,8 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::Bench(a) => bench(a),
         Cmd::Eval(args) => bicmp::eval::cli::run(&args),
         Cmd::Weights(a) => bicmp::weights::cli::run(a),
+        Cmd::RunTensors(a) => bicmp::cli::run_tensors(&a),
+        Cmd::Infer(a) => bicmp::cli::infer(&a),
     }
 }
 

@@ -206,7 +206,11 @@ impl Program {
     /// node; CPU: wall clock). Returns seconds per node, in graph order.
     pub fn profile(&mut self) -> Result<Vec<f64>> {
         match &mut self.inner {
-            Inner::Cpu { inputs, values, peak } => {
+            Inner::Cpu {
+                inputs,
+                values,
+                peak,
+            } => {
                 let r = super::cpu::run(&self.graph, inputs, &self.keep, None)?;
                 *values = r.values;
                 *peak = r.peak_bytes;

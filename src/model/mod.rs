@@ -402,15 +402,42 @@ impl Runner {
 /// The block of the network a node belongs to (for per-stage timings), from its name.
 pub fn stage_of(node: &str) -> &'static str {
     const TABLE: &[(&str, &str)] = &[
-        ("image_modality_feat.reconstration_net", "imgCMP adapter (voxel -> frame)"),
-        ("image_modality_feat.stereo_matching_net.f_net_F", "imgCMP encoder (frame)"),
-        ("image_modality_feat.stereo_matching_net.f_net_E", "imgCMP encoder (adapted voxel)"),
-        ("image_modality_feat.stereo_matching_net.f_net_D", "imgCMP decoder x2"),
-        ("event_modality_feat.concentration_net", "evCMP concentration net"),
-        ("event_modality_feat.reconstration_net", "evCMP adapter (frame -> events)"),
-        ("event_modality_feat.stereo_matching_net.f_net_F", "evCMP encoder (adapted frame)"),
-        ("event_modality_feat.stereo_matching_net.f_net_E", "evCMP encoder (concentration)"),
-        ("event_modality_feat.stereo_matching_net.f_net_D", "evCMP decoder x2"),
+        (
+            "image_modality_feat.reconstration_net",
+            "imgCMP adapter (voxel -> frame)",
+        ),
+        (
+            "image_modality_feat.stereo_matching_net.f_net_F",
+            "imgCMP encoder (frame)",
+        ),
+        (
+            "image_modality_feat.stereo_matching_net.f_net_E",
+            "imgCMP encoder (adapted voxel)",
+        ),
+        (
+            "image_modality_feat.stereo_matching_net.f_net_D",
+            "imgCMP decoder x2",
+        ),
+        (
+            "event_modality_feat.concentration_net",
+            "evCMP concentration net",
+        ),
+        (
+            "event_modality_feat.reconstration_net",
+            "evCMP adapter (frame -> events)",
+        ),
+        (
+            "event_modality_feat.stereo_matching_net.f_net_F",
+            "evCMP encoder (adapted frame)",
+        ),
+        (
+            "event_modality_feat.stereo_matching_net.f_net_E",
+            "evCMP encoder (concentration)",
+        ),
+        (
+            "event_modality_feat.stereo_matching_net.f_net_D",
+            "evCMP decoder x2",
+        ),
         ("stereo_matching_net.f_net_V", "context encoder"),
         ("stereo_matching_net.dres", "3-D aggregation"),
         ("stereo_matching_net.classif", "3-D aggregation"),
@@ -423,8 +450,16 @@ pub fn stage_of(node: &str) -> &'static str {
     if node.contains(".s8.") || node.starts_with("net8") || node.starts_with("inp8") {
         return "GRU stage 1/8 (6 iterations)";
     }
-    if node.contains(".s4.") || node.starts_with("net4") || node.starts_with("inp4") || node.starts_with("disp4") {
+    if node.contains(".s4.")
+        || node.starts_with("net4")
+        || node.starts_with("inp4")
+        || node.starts_with("disp4")
+    {
         return "GRU stage 1/4 (6 iterations)";
     }
-    TABLE.iter().find(|(p, _)| node.starts_with(p)).map(|(_, s)| *s).unwrap_or("other")
+    TABLE
+        .iter()
+        .find(|(p, _)| node.starts_with(p))
+        .map(|(_, s)| *s)
+        .unwrap_or("other")
 }
