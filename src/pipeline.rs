@@ -219,12 +219,20 @@ pub fn prepare_frame(frame: &Path, calib: &Calibration, warped: bool) -> Result<
         }
         return Ok(frame_tensor_bgr(&f));
     }
-    if f.width() < w || f.height() < h {
+    let k1 = calib.cam_rect[1];
+    if (f.width(), f.height()) != (k1.width as usize, k1.height as usize) {
+        let hint = if (f.width(), f.height()) == (w, h) {
+            ": is it already warped? then pass --frame-warped"
+        } else {
+            ""
+        };
         bail!(
-            "{}: the frame is {}x{}, smaller than the event camera's {w}x{h}: is it already warped? then pass --frame-warped",
+            "{}: the frame is {}x{} but the frame camera (camRect1) is {}x{}{hint}",
             frame.display(),
             f.width(),
-            f.height()
+            f.height(),
+            k1.width,
+            k1.height
         );
     }
     let hl = calib.h_left()?;

@@ -1,0 +1,318 @@
+//! `bicmp run-tensors` and `bicmp infer` end to end, and their bad-input behaviour: one-line
+//! errors naming the file and the problem, non-zero exits, no partial outputs.
+
+use bicmp::tensor::{diff, read_safetensors, write_safetensors, RawTensor};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn data(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data")
+        .join(rel)
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("bicmp-cli-model-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn bicmp(args: &[&str]) -> (i32, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_bicmp"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// The seeded weights as a file, written once per test binary run.
+fn seeded_weights() -> PathBuf {
+    static ONCE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    ONCE.get_or_init(|| {
+        let d = tmp("weights");
+        let p = d.join("seeded.safetensors");
+        let (code, _, err) = bicmp(&["weights", "seeded", "--out", p.to_str().unwrap()]);
+        assert_eq!(code, 0, "{err}");
+        p
+    })
+    .clone()
+}
+
+fn one_error_line(err: &str) -> &str {
+    let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected one error line, got: {err}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    lines[0]
+}
+
+#[test]
+fn run_tensors_on_the_case2_reference_file() {
+    let w = seeded_weights();
+    let d = tmp("rt");
+    let out = d.join("out.safetensors");
+    let input = data("golden/case2.safetensors.zst");
+    let (code, stdout, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("13 tensors"), "{stdout}");
+    let got = read_safetensors(&out).unwrap();
+    let want = read_safetensors(&input).unwrap();
+    for k in 0..12 {
+        assert!(got.contains_key(&format!("iter.pred.{k:02}")));
+    }
+    let d = diff(
+        &got["output.disparity"].to_f32().data,
+        &want["output.disparity"].to_f32().data,
+    );
+    assert!(d.rel_l2 <= 5e-6 && d.max_abs <= 5e-4, "{d}");
+    let d = diff(
+        &got["iter.pred.03"].to_f32().data,
+        &want["iter.pred.03"].to_f32().data,
+    );
+    assert!(d.rel_l2 <= 1e-5 && d.max_abs <= 1e-3, "{d}");
+}
+
+#[test]
+fn run_tensors_bad_inputs() {
+    let w = seeded_weights();
+    let d = tmp("rt-bad");
+    let out = d.join("out.safetensors");
+    // A missing weights file says where the official checkpoint comes from.
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        "/nonexistent/w.safetensors",
+        "--input",
+        "x",
+        "--output",
+        "y",
+        "--backend",
+        "cpu",
+    ]);
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("/nonexistent/w.safetensors")
+            && line.contains("drive.google.com")
+            && line.contains("bicmp weights convert"),
+        "{line}"
+    );
+    // A missing input tensor names the file and the tensor.
+    let mut t = BTreeMap::new();
+    t.insert(
+        "input.image".to_string(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 3, 64, 64])),
+    );
+    let inp = d.join("partial.safetensors");
+    write_safetensors(&inp, &t).unwrap();
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        inp.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("partial.safetensors") && line.contains("input.event_stack"),
+        "{line}"
+    );
+    // Sizes that disagree.
+    t.insert(
+        "input.event_stack".into(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 1, 64, 48, 1, 10])),
+    );
+    t.insert(
+        "input.event_voxel".into(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 5, 64, 64])),
+    );
+    write_safetensors(&inp, &t).unwrap();
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        inp.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("event stack") && line.contains("same size"),
+        "{line}"
+    );
+    // Too small.
+    let mut s = BTreeMap::new();
+    s.insert(
+        "input.image".to_string(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 3, 16, 64])),
+    );
+    s.insert(
+        "input.event_stack".into(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 1, 16, 64, 1, 10])),
+    );
+    s.insert(
+        "input.event_voxel".into(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 5, 16, 64])),
+    );
+    write_safetensors(&inp, &s).unwrap();
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        inp.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("16x64") && line.contains("at least 32"),
+        "{line}"
+    );
+    // A corrupt input file.
+    std::fs::write(&inp, b"not a safetensors file").unwrap();
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        inp.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(line.contains("partial.safetensors"), "{line}");
+    // Weights missing keys list them.
+    let mut wt = BTreeMap::new();
+    wt.insert(
+        "stereo_matching_net.classif.2.weight".to_string(),
+        RawTensor::from_f32(&bicmp::Tensor::zeros(&[8, 16, 3, 3, 3])),
+    );
+    let wp = d.join("few.safetensors");
+    write_safetensors(&wp, &wt).unwrap();
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        wp.to_str().unwrap(),
+        "--input",
+        inp.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("few.safetensors")
+            && line.contains("missing")
+            && line.contains("image_modality_feat.reconstration_net.conv1.block.0.weight"),
+        "{line}"
+    );
+    assert!(
+        !out.exists(),
+        "no output may be left behind after a failure"
+    );
+}
+
+fn mini() -> PathBuf {
+    data("dsec-mini/test/synth_00_a")
+}
+
+#[test]
+fn infer_bad_inputs() {
+    let w = seeded_weights();
+    let m = mini();
+    let d = tmp("infer-bad");
+    let out = d.join("d.exr");
+    let arg = |p: PathBuf| p.to_str().unwrap().to_string();
+    let base = |frame: PathBuf, t: &str, warped: bool| {
+        let mut v = vec![
+            "infer".to_string(),
+            "--weights".into(),
+            arg(w.clone()),
+            "--frame".into(),
+            arg(frame),
+            "--calib".into(),
+            arg(m.join("calibration/cam_to_cam.yaml")),
+            "--events".into(),
+            arg(m.join("events/right/events.h5")),
+            "--rectify-map".into(),
+            arg(m.join("events/right/rectify_map.h5")),
+            "--t-us".into(),
+            t.into(),
+            "--out".into(),
+            arg(out.clone()),
+            "--backend".into(),
+            "cpu".into(),
+        ];
+        if warped {
+            v.push("--frame-warped".into());
+        }
+        v
+    };
+    let run = |v: Vec<String>| bicmp(&v.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    // A timestamp outside the recording.
+    let (code, _, err) = run(base(m.join("images/warp_left/000002.png"), "1000", true));
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("events.h5") && line.contains("outside the recording"),
+        "{line}"
+    );
+    // A frame in the frame camera's view passed as warped: sizes disagree.
+    let (code, _, err) = run(base(
+        m.join("images/left/rectified/000002.png"),
+        "49599402840",
+        true,
+    ));
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(
+        line.contains("000002.png")
+            && line.contains("1440x1080")
+            && line.contains("--frame-warped"),
+        "{line}"
+    );
+    // A warped frame passed as unwarped.
+    let (code, _, err) = run(base(
+        m.join("images/warp_left/000002.png"),
+        "49599402840",
+        false,
+    ));
+    let line = one_error_line(&err);
+    assert_ne!(code, 0);
+    assert!(line.contains("already warped"), "{line}");
+    assert!(!out.exists());
+}
