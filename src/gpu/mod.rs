@@ -12,6 +12,19 @@ use crate::{bail, err};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
+thread_local! {
+    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Run `f` with the portable (workgroup-memory tiled) kernels forced for GPU programs compiled
+/// on this thread inside it, so tests cover both kernel families on one adapter.
+pub fn with_portable_kernels<R>(f: impl FnOnce() -> R) -> R {
+    FORCE_PORTABLE.with(|c| c.set(true));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    FORCE_PORTABLE.with(|c| c.set(false));
+    r.unwrap_or_else(|e| std::panic::resume_unwind(e))
+}
+
 /// Environment variable that selects an adapter by (case-insensitive) name substring.
 pub const ADAPTER_ENV: &str = "BICMP_ADAPTER";
 
@@ -186,6 +199,16 @@ impl Gpu {
 
     pub fn name(&self) -> String {
         describe(&self.info)
+    }
+
+    /// Whether to use the subgroup-broadcast kernels (conv2d_sg, conv3d_sg, ...): the adapter
+    /// has subgroups of at least 8 lanes, `BICMP_PORTABLE_KERNELS=1` is not set, and the
+    /// portable kernels are not forced for this thread ([`with_portable_kernels`]).
+    pub fn subgroup_kernels(&self) -> bool {
+        self.features.contains(wgpu::Features::SUBGROUP)
+            && self.info.subgroup_min_size >= 8
+            && !FORCE_PORTABLE.with(|c| c.get())
+            && std::env::var("BICMP_PORTABLE_KERNELS").map_or(true, |v| v != "1")
     }
 
     pub fn has_timestamps(&self) -> bool {

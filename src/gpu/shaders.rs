@@ -23,7 +23,7 @@ shader_table!(
     "attention3d.wgsl",
     "common.wgsl",
     "concat.wgsl",
-    "conv2d.wgsl",
+    "conv2d.wgsl", "conv2d_sg.wgsl",
     "conv3d.wgsl",
     "conv3d_pack.wgsl",
     "conv3d_sg.wgsl",

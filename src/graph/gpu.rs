@@ -217,23 +217,50 @@ impl GpuProgram {
                 tensor_buf[*ti] = Some(BufRef(mp.slot_of[k]));
             }
         }
+        // Constants: uploaded once, in the layout each consumer asks for (raw unless the op
+        // re-lays it out, e.g. packed conv weights); a layout shared by several nodes (the
+        // update blocks' 6 iterations) is uploaded once.
         let mut constant_bytes = 0;
-        for (ti, t) in g.tensors.iter().enumerate() {
-            if let TensorKind::Constant(c) = &t.kind {
-                if t.bytes() > max_bind {
+        let mut uploaded: std::collections::HashMap<(usize, String), BufRef> = std::collections::HashMap::new();
+        let mut input_buf: Vec<Vec<BufRef>> = Vec::with_capacity(g.nodes.len());
+        for n in &g.nodes {
+            let mut bufs = Vec::with_capacity(n.inputs.len());
+            for (k, &i) in n.inputs.iter().enumerate() {
+                let t = &g.tensors[i.idx()];
+                let TensorKind::Constant(c) = &t.kind else {
+                    bufs.push(tensor_buf[i.idx()].unwrap());
+                    continue;
+                };
+                let (key, data) = match n.op.gpu_constant_layout(k, c, &gpu) {
+                    Some((key, data)) => (key, Some(data)),
+                    None => (String::new(), None),
+                };
+                if let Some(&b) = uploaded.get(&(i.idx(), key.clone())) {
+                    bufs.push(b);
+                    continue;
+                }
+                let values = data.as_deref().unwrap_or(&c.data);
+                let bytes = values.len() as u64 * 4;
+                if bytes > max_bind {
                     bail!(
                         "constant '{}' {} is {}, over this adapter's max storage binding size of {}",
                         t.name,
                         shape_str(&t.shape),
-                        fmt_bytes(t.bytes()),
+                        fmt_bytes(bytes),
                         fmt_bytes(max_bind)
                     );
                 }
-                tensor_buf[ti] = Some(BufRef(buffers.len()));
-                buffers.push(gpu.upload(&t.name, &c.data)?);
-                buffer_words.push(c.data.len());
-                constant_bytes += t.bytes();
+                let b = BufRef(buffers.len());
+                buffers.push(gpu.upload(&t.name, values)?);
+                buffer_words.push(values.len());
+                constant_bytes += bytes;
+                uploaded.insert((i.idx(), key), b);
+                if data.is_none() {
+                    tensor_buf[i.idx()] = Some(b);
+                }
+                bufs.push(b);
             }
+            input_buf.push(bufs);
         }
         let dummy = BufRef(buffers.len());
         buffers.push(gpu.storage_buffer("dummy", 16)?);
@@ -245,10 +272,8 @@ impl GpuProgram {
                 inputs: n
                     .inputs
                     .iter()
-                    .map(|&i| GpuTensor {
-                        buf: tensor_buf[i.idx()].unwrap(),
-                        shape: g.shape(i).to_vec(),
-                    })
+                    .zip(&input_buf[ni])
+                    .map(|(&i, &buf)| GpuTensor { buf, shape: g.shape(i).to_vec() })
                     .collect(),
                 outputs: n
                     .outputs

@@ -243,6 +243,58 @@ impl Op for Conv2d {
     }
 }
 
+/// (output channels, output pixels) per invocation of conv2d_sg.wgsl: 32 accumulators.
+fn sg_tile(cout: usize) -> (usize, usize) {
+    match cout {
+        0..=8 => (8, 4),
+        9..=16 => (16, 2),
+        _ => (32, 1),
+    }
+}
+
+/// Invocations per workgroup of conv2d_sg.wgsl.
+const SG_NT: usize = 64;
+
+impl Conv2d {
+    /// The subgroup-broadcast kernel; weights packed by `gpu_constant_layout`.
+    fn gpu_subgroup(&self, enc: &mut Encoder<'_>, io: &GpuIo, g: &Geo) -> Result<()> {
+        let (bm, rn) = sg_tile(g.cout);
+        let coutp = g.cout.div_ceil(bm) * bm;
+        let n_pix = g.ho * g.wo;
+        let tiles_n = n_pix.div_ceil(SG_NT * rn);
+        let tiles = (coutp / bm) * tiles_n;
+        let k = Kernel::new("conv2d_sg.wgsl", "main")
+            .define("KH", g.kh as i64)
+            .define("KW", g.kw as i64)
+            .define("SH", self.stride.0 as i64)
+            .define("SW", self.stride.1 as i64)
+            .define("BQ", (bm / 4) as i64)
+            .define("RN", rn as i64);
+        let p = Params::new()
+            .u(g.cin)
+            .u(g.h)
+            .u(g.w)
+            .u(g.cout)
+            .u(g.ho)
+            .u(g.wo)
+            .u(self.pad.0)
+            .u(self.pad.1)
+            .u(n_pix)
+            .u(tiles_n)
+            .u(tiles)
+            .u(coutp)
+            .u(self.act.code() as usize)
+            .f(self.act.alpha())
+            .u(self.bias as usize)
+            .u(self.residual as usize);
+        let bias = if self.bias { io.inputs[2].buf } else { enc.dummy() };
+        let res = if self.residual { io.inputs[2 + self.bias as usize].buf } else { enc.dummy() };
+        let mut wg = grid(tiles as u64)?;
+        wg[2] = g.n as u32;
+        enc.dispatch(&k, p.words(), &[io.inputs[0].buf, io.inputs[1].buf, bias, res, io.outputs[0].buf], wg)
+    }
+}
+
 /// (threads along Cout, threads along pixels, rows per thread, columns per thread, K step).
 /// `BICMP_CONV_TILE=tm,tn,rm,rn,bk` overrides it (for tuning experiments).
 fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
@@ -544,6 +596,20 @@ mod tests {
 
     #[test]
     fn gpu_matches_cpu_kernels_and_strides() {
+        kernels_and_strides();
+    }
+
+    #[test]
+    fn portable_kernel_matches_cpu_kernels_and_strides() {
+        crate::gpu::with_portable_kernels(kernels_and_strides);
+    }
+
+    #[test]
+    fn portable_kernel_matches_cpu_fused_epilogues() {
+        crate::gpu::with_portable_kernels(fused_epilogues);
+    }
+
+    fn kernels_and_strides() {
         for (x, w, op) in [
             (vec![1, 5, 13, 17], vec![7, 5, 3, 3], Conv2d::new(1, 1)),
             (vec![1, 6, 15, 11], vec![9, 6, 3, 3], Conv2d::new(2, 1)),
@@ -580,6 +646,10 @@ mod tests {
 
     #[test]
     fn gpu_matches_cpu_fused_epilogues() {
+        fused_epilogues();
+    }
+
+    fn fused_epilogues() {
         for act in [
             Act::Relu,
             Act::LeakyRelu(0.1),
