@@ -49,6 +49,7 @@
 pub mod blosc;
 pub mod cli;
 pub mod dsec;
+pub mod gpu;
 pub mod h5write;
 pub mod npy;
 pub mod prophesee;
@@ -57,6 +58,7 @@ pub mod text;
 pub mod write;
 
 pub use dsec::{load_rectify_map, RectifyMap};
+pub use gpu::{represent_on, GpuRepresenter};
 pub use repr::{mixed_density_stack, rectify, represent, voxel_grid, RectifiedEvents, Report};
 
 use crate::error::{Context, Result};

@@ -393,13 +393,54 @@ pub fn represent(
     represent_with(reader.as_mut(), map.as_ref(), t_end_us, &opts)
 }
 
-/// [`represent`] on an open reader and a loaded map.
+/// [`represent`] on an open reader and a loaded map (CPU reference).
 pub fn represent_with(
     reader: &mut dyn EventReader,
     map: Option<&RectifyMap>,
     t_end_us: i64,
     o: &RepresentOptions,
 ) -> Result<(Tensor, Tensor, Report)> {
+    let (ev, w, mut rep) = read_sample(reader, map, t_end_us, o)?;
+    let t_rep = Instant::now();
+    let (stack, voxel, counts) = represent_events(&ev, w.ks, w.kv, map, o.height, o.width)
+        .map_err(|e| e.context(&reader.info().name()))?;
+    finish_report(&mut rep, &w, ev.len(), &counts, map.is_some(), t_end_us);
+    rep.represent_time = t_rep.elapsed();
+    if stack.data.len() != o.height * o.width * STACK_LEVELS {
+        return Err(err!("internal: stack size"));
+    }
+    Ok((stack, voxel, rep))
+}
+
+/// Where the two windows of one sample lie in the events read for it: the stack uses
+/// `ev[ks..]`, the voxel grid `ev[kv..]` (both end at the last event before `t_end`).
+#[derive(Clone, Copy, Debug)]
+pub struct SampleWindows {
+    /// Output size `(height, width)`.
+    pub frame: (usize, usize),
+    pub ks: usize,
+    pub kv: usize,
+    pub stack: WindowInfo,
+    pub voxel: WindowInfo,
+}
+
+/// Event counts and statistics of one representation, for the [`Report`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ReprCounts {
+    /// Events of each window left after rectification / the frame mask.
+    pub stack_kept: usize,
+    pub voxel_kept: usize,
+    pub voxel_stats: VoxelStats,
+}
+
+/// Check the options and the map, and read the events of one sample: one read serves both
+/// windows (the larger contains the smaller). Shared by the CPU and GPU paths.
+pub fn read_sample(
+    reader: &mut dyn EventReader,
+    map: Option<&RectifyMap>,
+    t_end_us: i64,
+    o: &RepresentOptions,
+) -> Result<(Events, SampleWindows, Report)> {
     let (h, w) = (o.height, o.width);
     if h == 0 || w == 0 {
         bail!("output size {h}x{w} is empty");
@@ -415,20 +456,16 @@ pub fn represent_with(
             }
         }
     }
-    let name = reader.info().name();
     let mut rep = Report {
         rectified: map.is_some(),
         ..Default::default()
     };
     let t_read = Instant::now();
-    // One read serves both: the larger window contains the smaller one.
     let nmax = o.stack_events.max(o.voxel_events);
     let (ev, win) = reader
         .window_before(t_end_us, nmax)
         .map_err(|e| e.context("reading the event window"))?;
     rep.read_time = t_read.elapsed();
-    let t_rep = Instant::now();
-    // Rectify the larger window once; the smaller window's survivors are a tail of it.
     let win_of = |n: usize| {
         let k = ev.len().saturating_sub(n);
         (
@@ -440,12 +477,35 @@ pub fn represent_with(
             },
         )
     };
-    let (ks, swin) = win_of(o.stack_events);
-    let (kv, vwin) = win_of(o.voxel_events);
-    let k0 = ks.min(kv);
+    let (ks, stack) = win_of(o.stack_events);
+    let (kv, voxel) = win_of(o.voxel_events);
+    Ok((
+        ev,
+        SampleWindows {
+            frame: (h, w),
+            ks,
+            kv,
+            stack,
+            voxel,
+        },
+        rep,
+    ))
+}
+
+/// Both representations of `ev[ks..]` (stack) and `ev[kv..]` (voxel grid) on the CPU:
+/// rectify the larger window once (the smaller window's survivors are a tail of it).
+pub fn represent_events(
+    ev: &Events,
+    ks: usize,
+    kv: usize,
+    map: Option<&RectifyMap>,
+    h: usize,
+    w: usize,
+) -> Result<(Tensor, Tensor, ReprCounts)> {
+    let k0 = ks.min(kv).min(ev.len());
     let (all, src) = match map {
-        Some(m) => rectify_range(&ev, k0..ev.len(), m, h, w).map_err(|e| e.context(&name))?,
-        None => unrectified_range(&ev, k0..ev.len(), h, w),
+        Some(m) => rectify_range(ev, k0..ev.len(), m, h, w)?,
+        None => unrectified_range(ev, k0..ev.len(), h, w),
     };
     // src[j] = raw index (relative to k0) of rectified event j, increasing.
     let tail = |k: usize| -> RectifiedEvents {
@@ -465,39 +525,56 @@ pub fn represent_with(
         (Some(s), Some(v)) => (s, v),
         (None, None) => (all.clone(), all),
     };
-    let sdrop = (ev.len() - ks) - srect.len();
-    if sdrop > 0 && map.is_none() {
+    let stack = mixed_density_stack(&srect, h, w);
+    let (voxel, vs) = voxel_grid_stats(&vrect, h, w);
+    Ok((
+        stack,
+        voxel,
+        ReprCounts {
+            stack_kept: srect.len(),
+            voxel_kept: vrect.len(),
+            voxel_stats: vs,
+        },
+    ))
+}
+
+/// Fill the report's windows, counts and warnings (same for every backend).
+pub fn finish_report(
+    rep: &mut Report,
+    w: &SampleWindows,
+    n_read: usize,
+    c: &ReprCounts,
+    rectified: bool,
+    t_end_us: i64,
+) {
+    let stack_len = n_read - w.ks;
+    let sdrop = stack_len - c.stack_kept;
+    if sdrop > 0 && !rectified {
         rep.warnings.push(format!(
-            "{sdrop} of {} events lie outside the {w}x{h} frame and were dropped (no rectify map given)",
-            ev.len() - ks
+            "{sdrop} of {stack_len} events lie outside the {}x{} frame and were dropped (no rectify map given)",
+            w.frame.1, w.frame.0
         ));
     }
-    if ev.is_empty() {
+    if n_read == 0 {
         rep.warnings.push(format!(
             "no events before t = {t_end_us} µs: the representations are zero"
         ));
-    } else if srect.is_empty() {
+    } else if c.stack_kept == 0 {
         rep.warnings.push(
             "no event of the window lands inside the frame: the representations are zero".into(),
         );
     }
-    let stack = mixed_density_stack(&srect, h, w);
-    let (voxel, vs) = voxel_grid_stats(&vrect, h, w);
+    let vs = c.voxel_stats;
     if vs.nonzero > 0 && vs.std == 0.0 {
         rep.warnings.push(
             "all non-zero voxel cells are equal (std 0): they are set to 0 instead of 0/0".into(),
         );
     }
-    rep.represent_time = t_rep.elapsed();
-    rep.voxel_window = Some(vwin);
-    rep.stack_window = Some(swin);
-    rep.voxel_kept = vrect.len();
-    rep.stack_kept = srect.len();
+    rep.voxel_window = Some(w.voxel);
+    rep.stack_window = Some(w.stack);
+    rep.voxel_kept = c.voxel_kept;
+    rep.stack_kept = c.stack_kept;
     rep.voxel_stats = vs;
-    if stack.data.len() != h * w * STACK_LEVELS {
-        return Err(err!("internal: stack size"));
-    }
-    Ok((stack, voxel, rep))
 }
 
 #[cfg(test)]

@@ -6,6 +6,7 @@
 //! the fallback adapter) is used when there is none.
 
 pub mod shaders;
+pub mod softfloat;
 
 use crate::error::Result;
 use crate::{bail, err};
@@ -398,6 +399,35 @@ impl Gpu {
         Ok(())
     }
 
+    /// Start recording several dispatches (and buffer clears/copies) for one submission.
+    pub fn batch(&self) -> Batch<'_> {
+        Batch {
+            gpu: self,
+            enc: self
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("batch"),
+                }),
+            scope: Some(self.device.push_error_scope(wgpu::ErrorFilter::Validation)),
+            keep: Vec::new(),
+            dispatches: 0,
+        }
+    }
+
+    /// Write raw bytes at `offset` of a buffer, padding the tail to a multiple of 4 bytes
+    /// (the queue's copy alignment) with zeros.
+    pub fn write_bytes(&self, buf: &wgpu::Buffer, offset: u64, bytes: &[u8]) {
+        let whole = bytes.len() / 4 * 4;
+        if whole > 0 {
+            self.queue.write_buffer(buf, offset, &bytes[..whole]);
+        }
+        if whole < bytes.len() {
+            let mut tail = [0u8; 4];
+            tail[..bytes.len() - whole].copy_from_slice(&bytes[whole..]);
+            self.queue.write_buffer(buf, offset + whole as u64, &tail);
+        }
+    }
+
     /// A uniform buffer holding `params` (padded to 16 bytes).
     pub fn uniform_buffer(&self, params: &[u32]) -> Result<wgpu::Buffer> {
         let mut words = params.to_vec();
@@ -459,6 +489,180 @@ impl Gpu {
     }
 }
 
+/// A float32 tensor in a device buffer (e.g. a representation made on the GPU, ready to be
+/// copied into a program's input). The buffer may be larger than the tensor.
+#[derive(Clone, Debug)]
+pub struct DeviceTensor {
+    pub buffer: wgpu::Buffer,
+    pub shape: Vec<usize>,
+}
+
+impl DeviceTensor {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+    /// Read it back (waits for the GPU).
+    pub fn read(&self, gpu: &Gpu) -> Result<crate::tensor::Tensor> {
+        Ok(crate::tensor::Tensor {
+            shape: self.shape.clone(),
+            data: gpu.read_f32(&self.buffer, 0, self.numel())?,
+        })
+    }
+}
+
+/// Dispatches recorded into one command buffer (see [`Gpu::batch`]); each dispatch gets its
+/// own compute pass, so clears and copies can sit between them. Validation errors of the
+/// whole batch are reported by [`Batch::submit`].
+pub struct Batch<'a> {
+    gpu: &'a Gpu,
+    enc: wgpu::CommandEncoder,
+    scope: Option<wgpu::ErrorScopeGuard>,
+    keep: Vec<wgpu::Buffer>,
+    dispatches: usize,
+}
+
+impl Batch<'_> {
+    /// Record one dispatch: binding 0 = `params` (uniform), bindings 1.. = `buffers` in order.
+    /// A dispatch with zero workgroups in any dimension is skipped.
+    pub fn dispatch(
+        &mut self,
+        k: &Kernel,
+        params: &[u32],
+        buffers: &[&wgpu::Buffer],
+        workgroups: [u32; 3],
+    ) -> Result<()> {
+        let at: Vec<(u32, &wgpu::Buffer)> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (i as u32 + 1, *b))
+            .collect();
+        self.dispatch_at(k, params, &at, workgroups)
+    }
+
+    /// [`Batch::dispatch`] with explicit binding numbers, for files whose entry points use
+    /// different subsets of the bindings they declare.
+    pub fn dispatch_at(
+        &mut self,
+        k: &Kernel,
+        params: &[u32],
+        buffers: &[(u32, &wgpu::Buffer)],
+        workgroups: [u32; 3],
+    ) -> Result<()> {
+        if workgroups.contains(&0) {
+            return Ok(());
+        }
+        let maxd = self.gpu.limits.max_compute_workgroups_per_dimension;
+        if workgroups.iter().any(|&w| w > maxd) {
+            bail!(
+                "kernel {}::{}: dispatch {workgroups:?} exceeds {maxd} workgroups per dimension",
+                k.shader,
+                k.entry
+            );
+        }
+        let pipe = self.gpu.pipeline(k)?;
+        let ubuf = self.gpu.uniform_buffer(params)?;
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: ubuf.as_entire_binding(),
+        }];
+        for (i, b) in buffers {
+            entries.push(wgpu::BindGroupEntry {
+                binding: *i,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let bg = self
+            .gpu
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(k.entry),
+                layout: &pipe.get_bind_group_layout(0),
+                entries: &entries,
+            });
+        {
+            let mut pass = self.enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(k.entry),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&pipe);
+            pass.set_bind_group(0, &bg, &[]);
+            pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        }
+        self.keep.push(ubuf);
+        self.dispatches += 1;
+        Ok(())
+    }
+
+    /// Zero `bytes` bytes (a multiple of 4) from the start of `buf`.
+    pub fn clear(&mut self, buf: &wgpu::Buffer, bytes: u64) {
+        if bytes > 0 {
+            self.enc.clear_buffer(buf, 0, Some(bytes));
+        }
+    }
+
+    /// Copy `bytes` bytes (a multiple of 4) between buffers.
+    pub fn copy(
+        &mut self,
+        src: &wgpu::Buffer,
+        src_offset: u64,
+        dst: &wgpu::Buffer,
+        dst_offset: u64,
+        bytes: u64,
+    ) {
+        if bytes > 0 {
+            self.enc
+                .copy_buffer_to_buffer(src, src_offset, dst, dst_offset, bytes);
+        }
+    }
+
+    /// Number of dispatches recorded so far.
+    pub fn dispatches(&self) -> usize {
+        self.dispatches
+    }
+
+    /// Submit everything recorded; fails on a validation error. Does not wait for the GPU
+    /// (a later readback or [`Gpu::wait`] does).
+    pub fn submit(mut self) -> Result<()> {
+        let enc = std::mem::replace(
+            &mut self.enc,
+            self.gpu.device.create_command_encoder(&Default::default()),
+        );
+        self.gpu.queue.submit([enc.finish()]);
+        if let Some(scope) = self.scope.take() {
+            if let Some(e) = pollster::block_on(scope.pop()) {
+                bail!("GPU batch failed: {}", error_text(&e));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A wgpu error with its causes on one line.
+pub fn error_text(e: &wgpu::Error) -> String {
+    let mut parts = vec![e
+        .to_string()
+        .lines()
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_string()];
+    let mut src = std::error::Error::source(e);
+    while let Some(s) = src {
+        parts.push(
+            s.to_string()
+                .lines()
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_string(),
+        );
+        src = s.source();
+    }
+    parts.retain(|p| !p.is_empty());
+    parts.dedup();
+    parts.join(": ")
+}
+
 pub fn fmt_bytes(b: u64) -> String {
     if b >= 1 << 30 {
         format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
@@ -487,6 +691,38 @@ pub fn grid(n: u64) -> Result<[u32; 3]> {
     }
     let x = n.div_ceil(y);
     Ok([x as u32, y as u32, 1])
+}
+
+/// Exclusive prefix sum of the first `n` u32 words of `buf`, in place (`shaders/scan.wgsl`:
+/// blocks of 1024, the block totals scanned recursively, then added back).
+pub fn scan_exclusive(b: &mut Batch, buf: &wgpu::Buffer, n: usize) -> Result<()> {
+    const BLOCK: usize = 1024;
+    if n == 0 {
+        return Ok(());
+    }
+    if n > u32::MAX as usize {
+        bail!("prefix sum of {n} values is too large");
+    }
+    let blocks = n.div_ceil(BLOCK);
+    let sums = b.gpu.storage_buffer("scan sums", blocks as u64 * 4)?;
+    let wg = grid(blocks as u64)?;
+    b.dispatch(
+        &Kernel::new("scan.wgsl", "scan_blocks"),
+        &[n as u32],
+        &[buf, &sums],
+        wg,
+    )?;
+    if blocks > 1 {
+        scan_exclusive(b, &sums, blocks)?;
+        b.dispatch(
+            &Kernel::new("scan.wgsl", "scan_add"),
+            &[n as u32],
+            &[buf, &sums],
+            wg,
+        )?;
+    }
+    b.keep.push(sums);
+    Ok(())
 }
 
 /// Builder for the uniform words of a dispatch (u32, i32 and f32 bit patterns).

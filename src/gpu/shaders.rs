@@ -23,7 +23,16 @@ shader_table!(
     "common.wgsl",
     "conv2d.wgsl",
     "elementwise.wgsl",
+    "ev_rectify.wgsl",
+    "ev_sort.wgsl",
+    "ev_stack.wgsl",
+    "ev_stats.wgsl",
+    "ev_voxel.wgsl",
     "permute.wgsl",
+    "scan.wgsl",
+    "softfloat.wgsl",
+    "softfloat_test.wgsl",
+    "warp.wgsl",
 );
 
 /// The source of a shader: embedded, or read from `$BICMP_SHADER_DIR/<name>` when that
