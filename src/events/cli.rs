@@ -1,8 +1,10 @@
 //! `bicmp events info | convert | represent`.
 
+use super::gpu::GpuRepresenter;
 use super::repr::{represent_with, RepresentOptions};
 use super::{dsec, open_with, scan, write, OpenOptions};
 use crate::error::{Context, Result};
+use crate::graph::Backend;
 use crate::tensor::{write_safetensors, RawTensor};
 use crate::{bail, err};
 use clap::{Args, Subcommand};
@@ -62,6 +64,10 @@ pub struct RepresentArgs {
     pub repeat: usize,
     #[arg(long, value_parser = parse_geometry)]
     pub geometry: Option<(u32, u32)>,
+    /// gpu: WGSL kernels (a real GPU, else lavapipe; BICMP_ADAPTER=<name> picks an adapter),
+    /// bit-exact with cpu, the plain reference implementation.
+    #[arg(long, default_value = "gpu", value_parser = ["gpu", "cpu"])]
+    pub backend: String,
 }
 
 fn parse_geometry(s: &str) -> std::result::Result<(u32, u32), String> {
@@ -202,6 +208,12 @@ fn represent(a: RepresentArgs) -> Result<()> {
         width: a.width,
         ..Default::default()
     };
+    let backend = Backend::from_name(&a.backend)?;
+    // One GPU representer for all repetitions: the map is uploaded once, buffers are reused.
+    let mut on_gpu = match &backend {
+        Backend::Gpu(g) => Some((g.clone(), GpuRepresenter::new(g.clone(), map.as_ref())?)),
+        Backend::Cpu => None,
+    };
     let mut reads = Vec::new();
     let mut reps = Vec::new();
     let mut last = None;
@@ -214,7 +226,13 @@ fn represent(a: RepresentArgs) -> Result<()> {
             },
         )?;
         let open_t = t_open.elapsed();
-        let out = represent_with(r.as_mut(), map.as_ref(), a.t_us, &opts)?;
+        let out = match &mut on_gpu {
+            Some((g, rp)) => {
+                let (s, v, rep) = rp.represent(r.as_mut(), a.t_us, &opts)?;
+                (s.read(g)?, v.read(g)?, rep)
+            }
+            None => represent_with(r.as_mut(), map.as_ref(), a.t_us, &opts)?,
+        };
         reads.push(open_t + out.2.read_time);
         reps.push(out.2.represent_time);
         last = Some(out);
@@ -258,7 +276,8 @@ fn represent(a: RepresentArgs) -> Result<()> {
             v[v.len() / 2].as_secs_f64() * 1e3
         };
         println!(
-            "timings (CPU, median of {}): read {:.1} ms, represent {:.1} ms (stack window {} events, voxel window {} events)",
+            "timings ({}, median of {}): read {:.1} ms, represent {:.1} ms (stack window {} events, voxel window {} events)",
+            backend.describe(),
             a.repeat,
             med(&mut reads),
             med(&mut reps),

@@ -646,6 +646,53 @@ mod tests {
         same(&g, &big, 0, 0, None, 30, 30, "large spans");
     }
 
+    /// The device tensors feed a program's inputs directly (no CPU round trip): the
+    /// network's event-stack rearrange and an identity on the voxel grid, compared with the
+    /// CPU representations through the same graph on the CPU backend.
+    #[test]
+    fn device_outputs_feed_a_program() {
+        use crate::graph::{CompileOptions, Graph, Program};
+        use crate::ops::permute::Permute;
+        let Some(g) = gpu() else { return };
+        let (h, w) = (12, 20);
+        let mut rng = Rng::new(11);
+        let ev = stream(&mut rng, 3000, w, h, 9, false);
+        let mut gr = Graph::new();
+        let si = gr.input("event", &[1, 1, h, w, 1, 10]);
+        let vi = gr.input("event_voxel", &[1, 5, h, w]);
+        let so = gr
+            .op1(
+                "rearrange",
+                Permute::new(&[0, 1, 5, 4, 2, 3]).reshape(&[1, 10, h, w]),
+                &[si],
+            )
+            .unwrap();
+        let vo = gr.op1("voxel", Permute::new(&[0, 1, 2, 3]), &[vi]).unwrap();
+        gr.mark_output(so);
+        gr.mark_output(vo);
+        let gr = Arc::new(gr);
+        let mut gp = Program::compile(
+            &Backend::Gpu(g.clone()),
+            gr.clone(),
+            CompileOptions::default(),
+        )
+        .unwrap();
+        let mut r = GpuRepresenter::new(g.clone(), None).unwrap();
+        let d = r.represent_events(&ev, 0, 1000, h, w).unwrap();
+        gp.set_input_device(si, &d.stack).unwrap();
+        gp.set_input_device(vi, &d.voxel).unwrap();
+        gp.run().unwrap();
+        let (cs, cv, _) = repr::represent_events(&ev, 0, 1000, None, h, w).unwrap();
+        let mut cp = Program::compile(&Backend::Cpu, gr, CompileOptions::default()).unwrap();
+        cp.set_input(si, &cs).unwrap();
+        cp.set_input(vi, &cv).unwrap();
+        cp.run().unwrap();
+        assert_eq!(gp.read(so).unwrap().data, cp.read(so).unwrap().data);
+        assert_eq!(gp.read(vo).unwrap().data, cp.read(vo).unwrap().data);
+        // Shapes are checked.
+        assert!(gp.set_input_device(vi, &d.stack).is_err());
+    }
+
     #[test]
     fn bad_input_is_an_error_like_on_the_cpu() {
         let Some(g) = gpu() else { return };

@@ -385,6 +385,26 @@ impl GpuProgram {
         Ok(())
     }
 
+    /// Copy an input from a device buffer (e.g. an event representation made on the GPU):
+    /// no CPU round trip. `src` must hold at least the input's values.
+    pub fn set_input_buffer(&self, id: TensorId, src: &wgpu::Buffer) -> Result<()> {
+        let n = self.tensor_numel[id.idx()];
+        let bytes = n as u64 * 4;
+        if src.size() < bytes {
+            bail!(
+                "input '{}' needs {n} values, the device buffer holds {}",
+                self.tensor_names[id.idx()],
+                src.size() / 4
+            );
+        }
+        let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+        if bytes > 0 {
+            enc.copy_buffer_to_buffer(src, 0, self.buf_of(id)?, 0, bytes);
+        }
+        self.gpu.queue.submit([enc.finish()]);
+        Ok(())
+    }
+
     /// Read a tensor back (only meaningful for outputs/kept tensors after `run`, or for the
     /// outputs of the node just run in `run_nodes`).
     pub fn read(&self, id: TensorId) -> Result<Vec<f32>> {

@@ -141,6 +141,30 @@ impl Program {
         Ok(())
     }
 
+    /// Set an input from a tensor on the device (see [`crate::gpu::DeviceTensor`]): a
+    /// device-to-device copy, no CPU round trip (GPU backend only).
+    pub fn set_input_device(&mut self, id: TensorId, t: &crate::gpu::DeviceTensor) -> Result<()> {
+        let info = &self.graph.tensors[id.idx()];
+        if !matches!(info.kind, TensorKind::Input) {
+            bail!("'{}' is not an input of the graph", info.name);
+        }
+        if t.shape != info.shape {
+            bail!(
+                "input '{}' has shape {}, the graph expects {}",
+                info.name,
+                shape_str(&t.shape),
+                shape_str(&info.shape)
+            );
+        }
+        match &mut self.inner {
+            Inner::Gpu(p) => p.set_input_buffer(id, &t.buffer),
+            Inner::Cpu { .. } => bail!(
+                "input '{}': a device tensor cannot feed the CPU backend (read it back first)",
+                self.graph.tensors[id.idx()].name
+            ),
+        }
+    }
+
     /// Run the forward pass.
     pub fn run(&mut self) -> Result<()> {
         match &mut self.inner {

@@ -23,6 +23,10 @@ pub struct WarpArgs {
     /// Output PNG (camRect0 size, same bit depth as the input).
     #[arg(long)]
     pub out: PathBuf,
+    /// gpu: the WGSL kernel (a real GPU, else lavapipe); cpu: the reference. Both give
+    /// OpenCV's pixels exactly.
+    #[arg(long, default_value = "gpu", value_parser = ["gpu", "cpu"])]
+    pub backend: String,
 }
 
 pub fn run(cmd: FrameCmd) -> Result<()> {
@@ -32,7 +36,14 @@ pub fn run(cmd: FrameCmd) -> Result<()> {
             let h = cal.h_left()?;
             let f = frames::load_frame(&a.frame)?;
             let r0 = cal.cam_rect0();
-            let out = frames::warp_frame(&f, &h, r0.width as usize, r0.height as usize);
+            let backend = crate::graph::Backend::from_name(&a.backend)?;
+            let (_, out) = crate::io::warp_gpu::warp_on(
+                &backend,
+                &f,
+                &h,
+                r0.width as usize,
+                r0.height as usize,
+            )?;
             frames::save_png(&a.out, &out)?;
             println!(
                 "{} -> {} ({}x{})",

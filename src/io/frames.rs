@@ -145,8 +145,9 @@ pub fn load_frame_bgr(path: &Path) -> Result<Tensor> {
     Ok(frame_tensor_bgr(&load_frame(path)?))
 }
 
-/// OpenCV `warpPerspective` block width for a destination of `cols x rows`.
-fn block_width(cols: usize, rows: usize) -> usize {
+/// OpenCV `warpPerspective` block width for a destination of `cols x rows` (its block layout
+/// decides the float64 evaluation order of the projected coordinates).
+pub fn block_width(cols: usize, rows: usize) -> usize {
     const BLOCK: usize = 32;
     let bh0 = (BLOCK / 2).min(rows).max(1);
     (BLOCK * BLOCK / bh0).min(cols).max(1)
