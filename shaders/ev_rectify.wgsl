@@ -23,14 +23,19 @@ struct Params {
 @group(0) @binding(1) var<storage, read> XS: array<u32>;
 @group(0) @binding(2) var<storage, read> YS: array<u32>;
 @group(0) @binding(3) var<storage, read> MAP: array<u32>;
-// Per event: pixel index y*w + x, or NONE when dropped; flag 1/0.
+// Per event: pixel index y*w + x, or NONE when dropped. Per tile of TILE events: kept ones.
 @group(0) @binding(4) var<storage, read_write> PIX: array<u32>;
-@group(0) @binding(5) var<storage, read_write> FLAG: array<u32>;
+@group(0) @binding(5) var<storage, read_write> TILECNT: array<u32>;
 // STATUS[0]: smallest event index with raw coordinates outside the map.
 @group(0) @binding(6) var<storage, read_write> STATUS: array<atomic<u32>>;
 
 const WG: u32 = 256u;
+const PER: u32 = 4u;
+// Events per tile count; the same TILE in ev_stack.wgsl and EV_TILE in events::gpu.
+const TILE: u32 = 1024u;
 const NONE: u32 = 0xffffffffu;
+
+var<workgroup> kept: atomic<u32>;
 
 // v >= 0 && v < bound for an f32 bit pattern v and a positive finite bound: non-negative
 // finite floats order like their bit patterns; -0.0 counts as 0; NaN and negatives fail.
@@ -47,12 +52,7 @@ fn trunc_bits(v: u32) -> u32 {
     return ((v & 0x7fffffu) | 0x800000u) >> (150u - min(be, 150u));
 }
 
-@compute @workgroup_size(WG)
-fn rectify(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let j = linear_wg(wid, nwg) * WG + lid;
-    if (j >= P.n) {
-        return;
-    }
+fn rectify_one(j: u32) -> u32 {
     let sh = (j & 1u) * 16u;
     let x = (XS[j >> 1u] >> sh) & 0xffffu;
     let y = (YS[j >> 1u] >> sh) & 0xffffu;
@@ -72,5 +72,27 @@ fn rectify(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid
         pix = y * P.w + x;
     }
     PIX[j] = pix;
-    FLAG[j] = select(0u, 1u, pix != NONE);
+    return select(0u, 1u, pix != NONE);
+}
+
+// One workgroup per tile of TILE = PER·WG events (coalesced: event k·WG + lid of the tile).
+@compute @workgroup_size(WG)
+fn rectify(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let tile = linear_wg(wid, nwg);
+    let j0 = tile * TILE;
+    if (lid == 0u) {
+        atomicStore(&kept, 0u);
+    }
+    workgroupBarrier();
+    var c = 0u;
+//!for k in 0..PER
+    if (j0 + {k}u * WG + lid < P.n) {
+        c += rectify_one(j0 + {k}u * WG + lid);
+    }
+//!end
+    atomicAdd(&kept, c);
+    workgroupBarrier();
+    if (lid == 0u && j0 < P.n) {
+        TILECNT[tile] = atomicLoad(&kept);
+    }
 }

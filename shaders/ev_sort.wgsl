@@ -28,7 +28,16 @@ const TILE: u32 = 256u;
 const NONE: u32 = 0xffffffffu;
 
 var<workgroup> hist: array<atomic<u32>, TILE>;
+// Digit counts of the tile's 8 groups of 32 events, then their exclusive prefix over groups.
+var<workgroup> sub_hist: array<atomic<u32>, 2048>;
 var<workgroup> dig: array<u32, TILE>;
+// The tile's digits packed four per word (byte k of word w = digit of invocation 4w + k).
+var<workgroup> packed: array<u32, 64>;
+
+// Number of zero bytes of x.
+fn zero_bytes(x: u32) -> u32 {
+    return countOneBits(~(((x & 0x7f7f7f7fu) + 0x7f7f7f7fu) | x | 0x7f7f7f7fu));
+}
 
 fn payload(i: u32) -> u32 {
     return select(SRC[i], i, P.first == 1u);
@@ -69,12 +78,38 @@ fn rs_scatter(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
         d = digit(jv);
     }
     dig[lid] = d;
+//!for k in 0..8
+    atomicStore(&sub_hist[lid * 8u + {k}u], 0u);
+//!end
+    workgroupBarrier();
+    let grp = lid >> 5u;
+    if (i < P.n) {
+        atomicAdd(&sub_hist[grp * 256u + d], 1u);
+    }
+    if ((lid & 3u) == 0u) {
+        packed[lid >> 2u] = dig[lid] | (dig[lid + 1u] << 8u) | (dig[lid + 2u] << 16u) | (dig[lid + 3u] << 24u);
+    }
+    workgroupBarrier();
+    // Invocation lid = digit: counts of that digit in the earlier groups.
+    var acc = 0u;
+//!for g in 0..8
+    let c{g} = atomicLoad(&sub_hist[{g}u * 256u + lid]);
+    atomicStore(&sub_hist[{g}u * 256u + lid], acc);
+    acc += c{g};
+//!end
     workgroupBarrier();
     if (i < P.n) {
-        // Invocations below lid hold earlier events of the tile (all valid when i is).
-        var r = 0u;
-        for (var k = 0u; k < lid; k++) {
-            r += select(0u, 1u, dig[k] == d);
+        // Rank among the same digits of the earlier events of the tile (all valid when this
+        // one is): earlier groups from the table, the own group four digits per step.
+        let dd = d * 0x01010101u;
+        var r = atomicLoad(&sub_hist[grp * 256u + d]);
+        let full = lid >> 2u;
+        for (var k = grp * 8u; k < full; k++) {
+            r += zero_bytes(packed[k] ^ dd);
+        }
+        let part_ = lid & 3u;
+        if (part_ != 0u) {
+            r += zero_bytes((packed[full] ^ dd) | (0xffffffffu << (8u * part_)));
         }
         DST[H[d * P.ntiles + t] + r] = jv;
     }

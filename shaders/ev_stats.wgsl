@@ -27,8 +27,8 @@ struct Params {
 const WG: u32 = 256u;
 const NP_BLOCK: u32 = 8192u;
 const LEAF: u32 = 128u;
-// Enough for every block length <= 8192 (checked in events::gpu tests).
-const MAX_LEAVES: u32 = 256u;
+// Leaf slots (8192 / 64) and the recursion depth bound (checked in events::gpu tests).
+const MAX_SLOTS: u32 = 128u;
 const DEPTH: u32 = 16u;
 
 @compute @workgroup_size(WG)
@@ -85,22 +85,42 @@ fn split(n: u32) -> u32 {
     return h - h % 8u;
 }
 
-var<workgroup> leaf_sum: array<u32, MAX_LEAVES>;
+// Slot k holds the sum of the leaf that contains position 64k of the block (every leaf of a
+// split block has 64 to 128 values, so each leaf has exactly one such slot: the first
+// multiple of 64 at or after its start).
+var<workgroup> leaf_sum: array<u32, MAX_SLOTS>;
 var<workgroup> wg_n: u32;
 
-// Walk the pairwise recursion tree of VALS[a .. a + n) depth first, leaves left to right.
-// combine == false: compute leaf number `mine` into leaf_sum (one leaf per invocation);
-// combine == true: add the leaf sums up the tree exactly like the recursion does.
-fn walk(a: u32, n: u32, combine: bool, mine: u32) -> u32 {
+// The leaf (start, length) of the pairwise tree of a block of n values that holds position q.
+fn leaf_of(n: u32, q: u32) -> vec2<u32> {
+    var a = 0u;
+    var len = n;
+    loop {
+        if (len <= LEAF) {
+            break;
+        }
+        let n2 = split(len);
+        if (q < a + n2) {
+            len = n2;
+        } else {
+            a += n2;
+            len -= n2;
+        }
+    }
+    return vec2<u32>(a, len);
+}
+
+// Add the leaf sums up the pairwise tree of a block of n values, exactly like the recursion
+// (depth first, left + right), with an explicit stack.
+fn combine(n: u32) -> u32 {
     var st_a: array<u32, DEPTH>;
     var st_n: array<u32, DEPTH>;
     var st_left: array<u32, DEPTH>;
     var st_done: array<u32, DEPTH>;
     var sp = 1u;
-    st_a[0] = a;
+    st_a[0] = 0u;
     st_n[0] = n;
     st_done[0] = 0u;
-    var leaf = 0u;
     var val = 0u;
     var have = false;
     loop {
@@ -108,12 +128,7 @@ fn walk(a: u32, n: u32, combine: bool, mine: u32) -> u32 {
             let top = sp - 1u;
             let tn = st_n[top];
             if (tn <= LEAF) {
-                if (combine) {
-                    val = leaf_sum[min(leaf, MAX_LEAVES - 1u)];
-                } else if (leaf == mine) {
-                    leaf_sum[min(leaf, MAX_LEAVES - 1u)] = pw_leaf(st_a[top], tn);
-                }
-                leaf += 1u;
+                val = leaf_sum[min((st_a[top] + 63u) / 64u, MAX_SLOTS - 1u)];
                 have = true;
                 sp -= 1u;
             } else {
@@ -136,25 +151,24 @@ fn walk(a: u32, n: u32, combine: bool, mine: u32) -> u32 {
             st_done[p] = 1u;
             st_left[p] = val;
             have = false;
-            let n2 = split(st_n[p]);
             if (sp >= DEPTH) {
                 break;
             }
+            let n2 = split(st_n[p]);
             st_a[sp] = st_a[p] + n2;
             st_n[sp] = st_n[p] - n2;
             st_done[sp] = 0u;
             sp += 1u;
         } else {
-            if (combine) {
-                val = f32_add(st_left[p], val);
-            }
+            val = f32_add(st_left[p], val);
             sp -= 1u;
         }
     }
     return val;
 }
 
-// One workgroup per 8192-block of VALS[0 .. STATUS[7]).
+// One workgroup per 8192-block of VALS[0 .. STATUS[7]): the leaves in parallel, then one
+// invocation combines them.
 @compute @workgroup_size(WG)
 fn block_sums(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     // Every entry point reads P so that binding 0 is part of its layout.
@@ -169,12 +183,16 @@ fn block_sums(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
         return;
     }
     let len = min(NP_BLOCK, n - start);
-    for (var k = lid; k < MAX_LEAVES; k += WG) {
-        walk(start, len, false, k);
+    let q = lid * 64u;
+    if (q < len && lid < MAX_SLOTS) {
+        let lf = leaf_of(len, q);
+        if (lf.x + 64u > q) {
+            leaf_sum[lid] = pw_leaf(start + lf.x, lf.y);
+        }
     }
     workgroupBarrier();
     if (lid == 0u) {
-        BSUM[blk] = walk(start, len, true, 0u);
+        BSUM[blk] = combine(len);
     }
 }
 

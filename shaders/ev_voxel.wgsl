@@ -54,20 +54,47 @@ fn i64_lt(a: vec2<u32>, b: vec2<u32>) -> bool {
     return ah < bh || (ah == bh && a.x < b.x);
 }
 
+var<workgroup> w_first: atomic<u32>;
+var<workgroup> w_last: atomic<u32>;
+var<workgroup> w_most: atomic<u32>;
+var<workgroup> w_unsorted: atomic<u32>;
+
+// Per-pixel counts, plus the first/last kept event, the largest count and the first time
+// decrease; those four are reduced in the workgroup first (one global atomic each per
+// workgroup instead of per event: a single address hit by every event serialises).
 @compute @workgroup_size(WG)
 fn vox_count(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let jv = linear_wg(wid, nwg) * WG + lid;
-    if (jv >= P.nv) {
-        return;
+    if (lid == 0u) {
+        atomicStore(&w_first, NONE);
+        atomicStore(&w_last, 0u);
+        atomicStore(&w_most, 0u);
+        atomicStore(&w_unsorted, NONE);
     }
-    if (jv > 0u && i64_lt(t_at(jv), t_at(jv - 1u))) {
-        atomicMin(&STATUS[1], jv);
+    workgroupBarrier();
+    if (jv < P.nv) {
+        if (jv > 0u && i64_lt(t_at(jv), t_at(jv - 1u))) {
+            atomicMin(&w_unsorted, jv);
+        }
+        let pix = PIX[P.v0 + jv];
+        if (pix != NONE) {
+            atomicMax(&w_most, atomicAdd(&CNT[pix], 1u) + 1u);
+            atomicMin(&w_first, jv);
+            atomicMax(&w_last, jv + 1u);
+        }
     }
-    let pix = PIX[P.v0 + jv];
-    if (pix != NONE) {
-        atomicMax(&STATUS[11], atomicAdd(&CNT[pix], 1u) + 1u);
-        atomicMin(&STATUS[2], jv);
-        atomicMax(&STATUS[3], jv);
+    workgroupBarrier();
+    if (lid == 0u) {
+        let f = atomicLoad(&w_first);
+        if (f != NONE) {
+            atomicMin(&STATUS[2], f);
+            atomicMax(&STATUS[3], atomicLoad(&w_last) - 1u);
+            atomicMax(&STATUS[11], atomicLoad(&w_most));
+        }
+        let u = atomicLoad(&w_unsorted);
+        if (u != NONE) {
+            atomicMin(&STATUS[1], u);
+        }
     }
 }
 
@@ -145,7 +172,7 @@ fn vox_replay(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
         let b = WT[o] + right;
         if (b < BINS) {
             let v = vec2<u32>(WT[o + 1u + 2u * right], WT[o + 2u + 2u * right]);
-            let nv = f32_from_f64(f64_add(f64_from_f32(pick(b, a0, a1, a2, a3, a4)), v));
+            let nv = f32_add_f64(pick(b, a0, a1, a2, a3, a4), v);
             a0 = select(a0, nv, b == 0u);
             a1 = select(a1, nv, b == 1u);
             a2 = select(a2, nv, b == 2u);

@@ -1,6 +1,8 @@
-// Exclusive prefix sum of u32 values, in place, in three steps (driven by gpu::scan):
-// `scan_blocks` scans each block of BLOCK = 4·WG values and writes the block total to S;
+// Exclusive prefix sum of u32 values, in place, in three steps (driven by gpu::scan_exclusive):
+// `scan_blocks` scans each block of BLOCK = PER·WG values and writes the block total to S;
 // S is scanned the same way (recursively); `scan_add` adds S[block] to the block's values.
+// Loads and stores are coalesced through workgroup memory; each invocation scans PER
+// consecutive values of the tile in registers.
 //!include common.wgsl
 
 struct Params {
@@ -12,47 +14,59 @@ struct Params {
 @group(0) @binding(2) var<storage, read_write> S: array<u32>;
 
 const WG: u32 = 256u;
-const BLOCK: u32 = 1024u;
+const PER: u32 = 8u;
+const BLOCK: u32 = 2048u;
 
+var<workgroup> tile: array<u32, BLOCK>;
 var<workgroup> part: array<u32, WG>;
-
-fn load(i: u32) -> u32 {
-    return select(0u, X[i], i < P.n);
-}
+var<workgroup> group: array<u32, 16>;
 
 @compute @workgroup_size(WG)
 fn scan_blocks(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let blk = linear_wg(wid, nwg);
-    let base = blk * BLOCK + lid * 4u;
-    let a0 = load(base);
-    let a1 = load(base + 1u);
-    let a2 = load(base + 2u);
-    let a3 = load(base + 3u);
-    let tot = a0 + a1 + a2 + a3;
-    // Hillis-Steele inclusive scan of the per-invocation totals.
+    let base = blk * BLOCK;
+//!for k in 0..PER
+    tile[{k}u * WG + lid] = select(0u, X[min(base + {k}u * WG + lid, P.n - 1u)], base + {k}u * WG + lid < P.n);
+//!end
+    workgroupBarrier();
+    let o = lid * PER;
+//!for k in 0..PER
+    let a{k} = tile[o + {k}u];
+//!end
+    let tot = a0 + a1 + a2 + a3 + a4 + a5 + a6 + a7;
+    // Exclusive prefix of the per-invocation totals in two levels of 16 (four barriers in
+    // all: barriers dominate on CPU implementations such as lavapipe).
     part[lid] = tot;
     workgroupBarrier();
-    for (var off = 1u; off < WG; off = off * 2u) {
-        let v = select(0u, part[select(0u, lid - off, lid >= off)], lid >= off);
-        workgroupBarrier();
-        part[lid] = part[lid] + v;
-        workgroupBarrier();
+    if (lid < 16u) {
+        var g = 0u;
+//!for k in 0..16
+        g += part[lid * 16u + {k}u];
+//!end
+        group[lid] = g;
     }
-    let excl = part[lid] - tot;
-    if (base < P.n) {
-        X[base] = excl;
+    workgroupBarrier();
+    var acc = 0u;
+    let gi = lid >> 4u;
+    for (var k = 0u; k < gi; k++) {
+        acc += group[k];
     }
-    if (base + 1u < P.n) {
-        X[base + 1u] = excl + a0;
+    for (var k = gi << 4u; k < lid; k++) {
+        acc += part[k];
     }
-    if (base + 2u < P.n) {
-        X[base + 2u] = excl + a0 + a1;
+//!for k in 0..PER
+    tile[o + {k}u] = acc;
+    acc += a{k};
+//!end
+    workgroupBarrier();
+//!for k in 0..PER
+    if (base + {k}u * WG + lid < P.n) {
+        X[base + {k}u * WG + lid] = tile[{k}u * WG + lid];
     }
-    if (base + 3u < P.n) {
-        X[base + 3u] = excl + a0 + a1 + a2;
-    }
+//!end
     if (lid == WG - 1u) {
-        S[blk] = part[lid];
+        // acc is now this invocation's inclusive prefix: the block total.
+        S[blk] = acc;
     }
 }
 
@@ -60,10 +74,10 @@ fn scan_blocks(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id)
 fn scan_add(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let blk = linear_wg(wid, nwg);
     let add = S[blk];
-    let base = blk * BLOCK + lid * 4u;
-    for (var k = 0u; k < 4u; k++) {
-        if (base + k < P.n) {
-            X[base + k] = X[base + k] + add;
-        }
+    let base = blk * BLOCK;
+//!for k in 0..PER
+    if (base + {k}u * WG + lid < P.n) {
+        X[base + {k}u * WG + lid] += add;
     }
+//!end
 }

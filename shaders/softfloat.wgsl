@@ -12,8 +12,7 @@
 // Simplifications (documented, never reached by the kernels that use this file): results
 // below the smallest normal are flushed to zero (inputs may be subnormal), infinities and
 // NaNs are not produced or understood (finite inputs, finite results).
-// f32 +, -, *, / are an f64 operation followed by rounding to f32: with 53 >= 2·24 + 2 bits
-// that double rounding is innocuous (Figueroa 1995), i.e. equal to one correct rounding.
+// f32 +, -, *, / work on 32-bit mantissas with guard and sticky bits (one rounding).
 
 // ---------------------------------------------------------------------------------------- u64
 
@@ -307,6 +306,65 @@ fn f64_add(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
     return f64_round(sa, ea, d);
 }
 
+// f32(f64(acc) + v) for an f32 acc and an f64 v (numpy's np.add.at on a float32 array with
+// a float64 addend): the f64 addition, rounded to f64, then to f32, without packing the
+// intermediate f64.
+fn f32_add_f64(acc: u32, v: vec2<u32>) -> u32 {
+    if (f32_is0(acc)) {
+        if (f64_is0(v)) {
+            return ((acc >> 31u) & (v.y >> 31u)) << 31u;
+        }
+        return f32_from_f64(v);
+    }
+    if (f64_is0(v)) {
+        return acc;
+    }
+    let ua = f32_unpack(acc);
+    let ub = f64_unpack(v);
+    // MSB of both at bit 62.
+    let la = u64_clz(ua.m) - 1u;
+    let lb = u64_clz(ub.m) - 1u;
+    var ma = u64_shl(ua.m, la);
+    var mb = u64_shl(ub.m, lb);
+    var ea = ua.e - i32(la);
+    var eb = ub.e - i32(lb);
+    var sa = ua.s;
+    var sb = ub.s;
+    if (ea < eb) {
+        let tm = ma;
+        ma = mb;
+        mb = tm;
+        let te = ea;
+        ea = eb;
+        eb = te;
+        let ts = sa;
+        sa = sb;
+        sb = ts;
+    }
+    mb = u64_shr_jam(mb, u32(min(ea - eb, 64)));
+    var m: vec2<u32>;
+    var s = sa;
+    if (sa == sb) {
+        m = u64_add(ma, mb);
+    } else if (u64_lt(ma, mb)) {
+        m = u64_sub(mb, ma);
+        s = sb;
+    } else {
+        m = u64_sub(ma, mb);
+        if (u64_is0(m)) {
+            return 0u;
+        }
+    }
+    // Round to 53 bits (the f64 result), then to 24 bits.
+    let lz = u64_clz(m);
+    let mn = u64_shl(m, lz);
+    var k = u64_shr(mn, 11u);
+    if (((mn.x >> 10u) & 1u) == 1u && ((mn.x & 0x3ffu) != 0u || (k.x & 1u) == 1u)) {
+        k = u64_add(k, vec2<u32>(1u, 0u));
+    }
+    return f32_round(s, ea - i32(lz) + 11, k);
+}
+
 fn f64_sub(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
     return f64_add(a, f64_neg(b));
 }
@@ -363,21 +421,79 @@ fn f64_div(a: vec2<u32>, b: vec2<u32>) -> vec2<u32> {
     }
     // d <= r < 2d: 55 quotient bits, then a sticky bit from the remainder.
     var q = vec2<u32>(0u, 0u);
-    for (var i = 0u; i < 55u; i++) {
+    for (var i = 0u; i < 11u; i++) {
+//!for k in 0..5
         q = u64_shl(q, 1u);
         if (!u64_lt(r, d)) {
             r = u64_sub(r, d);
             q.x |= 1u;
         }
         r = u64_shl(r, 1u);
+//!end
     }
     q = u64_shl(q, 1u);
     q.x |= select(0u, 1u, !u64_is0(r));
     return f64_round(s, e - 55, q);
 }
 
+// Exponent and mantissa of an f32 with the mantissa's LSB at bit 6 (MSB at bit 29 for
+// normal numbers): six guard bits for rounding. Subnormals keep exponent 1 without the
+// hidden bit, as in IEEE-754.
+fn f32_parts(a: u32) -> vec2<u32> {
+    let be = (a >> 23u) & 0xffu;
+    let frac = a & 0x7fffffu;
+    if (be == 0u) {
+        return vec2<u32>(1u, frac << 6u);
+    }
+    return vec2<u32>(be, (frac | 0x800000u) << 6u);
+}
+
+// x >> s with the lost bits ORed into bit 0.
+fn u32_shr_jam(x: u32, s: u32) -> u32 {
+    if (s == 0u) {
+        return x;
+    }
+    if (s >= 32u) {
+        return select(0u, 1u, x != 0u);
+    }
+    return (x >> s) | select(0u, 1u, (x << (32u - s)) != 0u);
+}
+
+// Correctly rounded float32 addition in 32-bit integers (faster than the f64 route).
 fn f32_add(a: u32, b: u32) -> u32 {
-    return f32_from_f64(f64_add(f64_from_f32(a), f64_from_f32(b)));
+    if (f32_is0(a)) {
+        if (f32_is0(b)) {
+            return (a & b) & 0x80000000u;
+        }
+        return b;
+    }
+    if (f32_is0(b)) {
+        return a;
+    }
+    var pa = f32_parts(a);
+    var pb = f32_parts(b);
+    var sa = a >> 31u;
+    var sb = b >> 31u;
+    if (pa.x < pb.x || (pa.x == pb.x && pa.y < pb.y)) {
+        let tp = pa;
+        pa = pb;
+        pb = tp;
+        let ts = sa;
+        sa = sb;
+        sb = ts;
+    }
+    let mb = u32_shr_jam(pb.y, pa.x - pb.x);
+    var m: u32;
+    if (sa == sb) {
+        m = pa.y + mb;
+    } else {
+        m = pa.y - mb;
+        if (m == 0u) {
+            return 0u;
+        }
+    }
+    // value = m · 2^(e - 150 - 6)
+    return f32_round(sa, i32(pa.x) - 156, vec2<u32>(m, 0u));
 }
 
 fn f32_sub(a: u32, b: u32) -> u32 {
@@ -385,11 +501,52 @@ fn f32_sub(a: u32, b: u32) -> u32 {
 }
 
 fn f32_mul(a: u32, b: u32) -> u32 {
-    return f32_from_f64(f64_mul(f64_from_f32(a), f64_from_f32(b)));
+    let s = (a ^ b) & 0x80000000u;
+    if (f32_is0(a) || f32_is0(b)) {
+        return s;
+    }
+    let pa = f32_parts(a);
+    let pb = f32_parts(b);
+    // (ma >> 6) · (mb >> 6) exactly in 48 bits.
+    let p = mul_wide(pa.y >> 6u, pb.y >> 6u);
+    return f32_round(s >> 31u, i32(pa.x) + i32(pb.x) - 300, p);
 }
 
 fn f32_div(a: u32, b: u32) -> u32 {
-    return f32_from_f64(f64_div(f64_from_f32(a), f64_from_f32(b)));
+    let s = (a ^ b) & 0x80000000u;
+    if (f32_is0(b)) {
+        return s | 0x7f800000u;
+    }
+    if (f32_is0(a)) {
+        return s;
+    }
+    let pa = f32_parts(a);
+    let pb = f32_parts(b);
+    // Mantissas with the MSB at bit 23 (subnormals normalised).
+    let ra = pa.y >> 6u;
+    let rb = pb.y >> 6u;
+    let la = countLeadingZeros(ra) - 8u;
+    let lb = countLeadingZeros(rb) - 8u;
+    var r = ra << la;
+    let d = rb << lb;
+    var e = (i32(pa.x) - i32(la)) - (i32(pb.x) - i32(lb));
+    if (r < d) {
+        r = r << 1u;
+        e -= 1;
+    }
+    // d <= r < 2d: 26 quotient bits, then a sticky bit from the remainder.
+    var q = 0u;
+    for (var i = 0u; i < 26u; i++) {
+        q = q << 1u;
+        if (r >= d) {
+            r -= d;
+            q |= 1u;
+        }
+        r = r << 1u;
+    }
+    q = (q << 1u) | select(0u, 1u, r != 0u);
+    // value = q · 2^(e - 26)
+    return f32_round(s >> 31u, e - 26, vec2<u32>(q, 0u));
 }
 
 // Correctly rounded square root of a non-negative f32 (negative input gives 0).

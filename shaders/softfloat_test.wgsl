@@ -35,7 +35,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
         case 10u: { r = f64_from_f32(a.x); }
         case 11u: { r = f64_from_u64(a); }
         case 12u: { r.x = u32(f64_round_even_sat(a, -32768, 32767)); }
-        case 13u: { r.x = f32_from_f64(f64_add(f64_from_f32(a.x), b)); }
+        case 13u: { r.x = f32_add_f64(a.x, b); }
         case 14u: { r = f64_trunc_mag(a); }
         case 15u: { r.x = f32_from_u32(a.x); }
         default: {}

@@ -1,19 +1,24 @@
 //! The event representations on the GPU (spec §4.1-4.3), bit-exact with the CPU references
 //! in [`super::repr`] (which reproduce the official float32 outputs bit for bit).
 //!
-//! One submission per sample, in this order (shaders `ev_*.wgsl`, `scan.wgsl`):
+//! Two submissions per sample (the replay's chunk count depends on the largest number of
+//! events at one pixel, read back in between with the error flags), in this order (shaders
+//! `ev_*.wgsl`, `scan.wgsl`):
 //! 1. **rectify** (`ev_rectify.wgsl`): per event, `rectify_map[y, x]`, the frame mask and the
-//!    truncated pixel; dropped events keep their slot with a flag 0, so event order is kept
-//!    without compaction. An exclusive prefix sum of the flags gives every kept event its
-//!    compact index (the index the official code sees after its mask).
+//!    truncated pixel; dropped events keep their slot (pixel NONE), so event order is kept
+//!    without compaction. Kept events are counted per 1024-event tile and prefix-summed,
+//!    which locates any compact index (the index the official code sees after its mask).
 //! 2. **stack** (`ev_stack.wgsl`): per pixel, the latest event by `atomicMax(index + 1)`
-//!    (order-independent, hence exact); level k holds its polarity when its compact index is
-//!    `>= s_k`. Integer only.
-//! 3. **voxel grid** (`ev_voxel.wgsl`): events are bucketed by pixel (counts, prefix sum,
-//!    atomic scatter), each bucket is sorted back into event order, and one invocation per
-//!    pixel replays its events: left-bin contributions, then right-bin ones, each
+//!    (order-independent, hence exact); level k holds its polarity when that event is at or
+//!    after the raw index of compact index `s_k`. Integer only.
+//! 3. **voxel grid** (`ev_voxel.wgsl`, `ev_sort.wgsl`): events are bucketed by pixel in event
+//!    order (counts, prefix sum, stable radix sort by pixel), and one invocation per pixel
+//!    replays its events: left-bin contributions, then right-bin ones, each
 //!    `f32(f64(acc) + v)`. The float64 time arithmetic (`ts = 4(t − t0)/ΔT`, `dt`, `1 − dt`)
-//!    and the accumulation run in exact integer soft-float (`softfloat.wgsl`).
+//!    and the accumulation run in exact integer soft-float (`softfloat.wgsl`). The replay
+//!    runs in chunks of 16,384 steps per dispatch: no kernel loops over a data-dependent
+//!    number of events in one invocation, because lavapipe silently ends an invocation after
+//!    65,535 loop iterations (measured; a hot pixel would otherwise be cut short).
 //! 4. **normalisation** (`ev_stats.wgsl`): the non-zero cells are compacted in order and
 //!    summed with numpy 1.26's float32 pairwise algorithm (8192-blocks, 128-leaves), then
 //!    mean, std and `(v − mean) / std`, all in exact soft-float.
@@ -45,7 +50,9 @@ use std::time::Instant;
 const WG: u64 = 256;
 const NONE: u32 = u32::MAX;
 /// Words of the status buffer (see the shaders for their meaning).
-const STATUS_WORDS: usize = 16;
+const STATUS_WORDS: usize = 32;
+/// Events per tile count of the rectify kernel (TILE in ev_rectify.wgsl and ev_stack.wgsl).
+const EV_TILE: usize = 1024;
 /// Replay steps per invocation and dispatch (CHUNK in ev_voxel.wgsl).
 const REPLAY_CHUNK: usize = 16384;
 
@@ -241,7 +248,8 @@ impl GpuRepresenter {
         gpu.write_bytes(&ps, 0, &ev.p[k0..]);
         gpu.write_bytes(&ts, 0, bytemuck::cast_slice(&ev.t[kv..]));
         let pix = self.buf("ev pixel", m as u64 * 4)?;
-        let flags = self.buf("ev flags", (m as u64 + 1) * 4)?;
+        let ev_tiles = m.div_ceil(EV_TILE);
+        let tiles = self.buf("ev tile counts", (ev_tiles as u64 + 1) * 4)?;
         let last = self.buf("stack last", npix as u64 * 4)?;
         let cnt = self.buf("voxel counts", (npix as u64 + 1) * 4)?;
         let off = self.buf("voxel offsets", (npix as u64 + 1) * 4)?;
@@ -257,7 +265,7 @@ impl GpuRepresenter {
         gpu.queue
             .write_buffer(&status, 0, bytemuck::cast_slice(&init));
         gpu.queue
-            .write_buffer(&flags, m as u64 * 4, bytemuck::bytes_of(&0u32));
+            .write_buffer(&tiles, ev_tiles as u64 * 4, bytemuck::bytes_of(&0u32));
         gpu.queue
             .write_buffer(&nzf, ncell as u64 * 4, bytemuck::bytes_of(&0u32));
         let dummy_map;
@@ -271,7 +279,7 @@ impl GpuRepresenter {
         let mut b = gpu.batch();
         b.clear(&last, npix as u64 * 4);
         b.clear(&cnt, (npix as u64 + 1) * 4);
-        // 1. Rectify, compact indices.
+        // 1. Rectify; kept events per tile, prefix-summed.
         let params = [
             m as u32,
             mw as u32,
@@ -285,15 +293,18 @@ impl GpuRepresenter {
         b.dispatch(
             &kernel("ev_rectify.wgsl", "rectify"),
             &params,
-            &[&xs, &ys, map_buf, &pix, &flags, &status],
-            wg_for(m)?,
+            &[&xs, &ys, map_buf, &pix, &tiles, &status],
+            grid(ev_tiles as u64)?,
         )?;
-        scan_exclusive(&mut b, &flags, m + 1)?;
-        b.copy(&flags, s0 as u64 * 4, &status, 4 * 4, 4);
-        b.copy(&flags, v0 as u64 * 4, &status, 5 * 4, 4);
-        b.copy(&flags, m as u64 * 4, &status, 6 * 4, 4);
-        // 2. Stack.
-        let sp = [m as u32, s0 as u32, npix as u32];
+        scan_exclusive(&mut b, &tiles, ev_tiles + 1)?;
+        // 2. Stack: level thresholds as raw indices, latest event per pixel, levels.
+        let sp = [m as u32, s0 as u32, npix as u32, v0 as u32, ev_tiles as u32];
+        b.dispatch_at(
+            &kernel("ev_stack.wgsl", "thresholds"),
+            &sp,
+            &[(1, &pix), (3, &tiles), (6, &status)],
+            [1, 1, 1],
+        )?;
         b.dispatch(
             &kernel("ev_stack.wgsl", "stack_last"),
             &sp,
@@ -303,7 +314,7 @@ impl GpuRepresenter {
         b.dispatch_at(
             &kernel("ev_stack.wgsl", "stack_write"),
             &sp,
-            &[(2, &last), (3, &flags), (4, &ps), (5, &stack)],
+            &[(2, &last), (4, &ps), (5, &stack), (6, &status)],
             wg_for(npix)?,
         )?;
         // 3. Voxel grid: counts and offsets per pixel, a stable radix sort by pixel, the
@@ -687,8 +698,15 @@ mod tests {
         cp.set_input(si, &cs).unwrap();
         cp.set_input(vi, &cv).unwrap();
         cp.run().unwrap();
-        assert_eq!(gp.read(so).unwrap().data, cp.read(so).unwrap().data);
-        assert_eq!(gp.read(vo).unwrap().data, cp.read(vo).unwrap().data);
+        for (name, id) in [("stack", so), ("voxel", vo)] {
+            let (a, b) = (gp.read(id).unwrap().data, cp.read(id).unwrap().data);
+            let differ = a
+                .iter()
+                .zip(&b)
+                .filter(|(x, y)| x.to_bits() != y.to_bits())
+                .count();
+            assert_eq!(differ, 0, "{name}: {differ} values differ");
+        }
         // Shapes are checked.
         assert!(gp.set_input_device(vi, &d.stack).is_err());
     }
@@ -720,29 +738,44 @@ mod tests {
         assert!(e.contains("not sorted") && e.contains("event 1"), "{e}");
     }
 
-    /// The pairwise walk of ev_stats.wgsl assumes at most 256 leaves and a recursion depth
-    /// below 16 for every block length up to 8192.
+    /// The pairwise sum of ev_stats.wgsl assumes, for every block length up to 8192: a
+    /// recursion depth below 16, and (when the block is split) leaves of 64 to 128 values, so
+    /// that each leaf holds exactly one position 64k (its slot) and there are <= 128 slots.
     #[test]
     fn pairwise_tree_fits_the_kernel() {
-        fn walk(n: usize, depth: usize, leaves: &mut usize, maxd: &mut usize) {
+        fn walk(
+            a: usize,
+            n: usize,
+            depth: usize,
+            top: bool,
+            leaves: &mut Vec<(usize, usize)>,
+            maxd: &mut usize,
+        ) {
             *maxd = (*maxd).max(depth);
             if n <= 128 {
-                *leaves += 1;
+                assert!(top || n >= 64, "leaf of {n}");
+                leaves.push((a, n));
                 return;
             }
             let mut n2 = n / 2;
             n2 -= n2 % 8;
-            walk(n2, depth + 1, leaves, maxd);
-            walk(n - n2, depth + 1, leaves, maxd);
+            walk(a, n2, depth + 1, false, leaves, maxd);
+            walk(a + n2, n - n2, depth + 1, false, leaves, maxd);
         }
-        let (mut most, mut deepest) = (0, 0);
+        let mut deepest = 0;
         for n in 1..=8192 {
-            let (mut l, mut d) = (0, 0);
-            walk(n, 1, &mut l, &mut d);
-            most = most.max(l);
-            deepest = deepest.max(d);
+            let mut leaves = Vec::new();
+            walk(0, n, 1, true, &mut leaves, &mut deepest);
+            let slots: Vec<usize> = leaves.iter().map(|&(a, _)| a.div_ceil(64)).collect();
+            for (&(a, l), &s) in leaves.iter().zip(&slots) {
+                assert!(
+                    64 * s >= a && 64 * s < a + l,
+                    "n={n}: slot {s} outside leaf ({a}, {l})"
+                );
+            }
+            assert!(slots.windows(2).all(|w| w[0] < w[1]));
+            assert!(*slots.last().unwrap() < 128);
         }
-        assert!(most <= 256, "{most} leaves");
         assert!(deepest < 16, "depth {deepest}");
     }
 }

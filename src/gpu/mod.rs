@@ -590,6 +590,22 @@ impl Batch<'_> {
         }
         self.keep.push(ubuf);
         self.dispatches += 1;
+        if std::env::var_os("BICMP_PROFILE_BATCH").is_some() {
+            // Kernel development: run each dispatch on its own and print its wall time.
+            let enc = std::mem::replace(
+                &mut self.enc,
+                self.gpu.device.create_command_encoder(&Default::default()),
+            );
+            let t = std::time::Instant::now();
+            self.gpu.queue.submit([enc.finish()]);
+            self.gpu.wait()?;
+            eprintln!(
+                "{:>9.3} ms  {}::{} {workgroups:?}",
+                t.elapsed().as_secs_f64() * 1e3,
+                k.shader,
+                k.entry
+            );
+        }
         Ok(())
     }
 
@@ -694,9 +710,9 @@ pub fn grid(n: u64) -> Result<[u32; 3]> {
 }
 
 /// Exclusive prefix sum of the first `n` u32 words of `buf`, in place (`shaders/scan.wgsl`:
-/// blocks of 1024, the block totals scanned recursively, then added back).
+/// blocks of 2048, the block totals scanned recursively, then added back).
 pub fn scan_exclusive(b: &mut Batch, buf: &wgpu::Buffer, n: usize) -> Result<()> {
-    const BLOCK: usize = 1024;
+    const BLOCK: usize = 2048;
     if n == 0 {
         return Ok(());
     }
@@ -747,5 +763,33 @@ impl Params {
     }
     pub fn words(&self) -> &[u32] {
         &self.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exclusive_scan_matches_the_cpu() {
+        let Some(crate::graph::Backend::Gpu(g)) = crate::ops::harness::test_gpu() else {
+            return;
+        };
+        let mut rng = crate::ops::Rng::new(5);
+        for n in [1usize, 2, 255, 2047, 2048, 2049, 5000, 2048 * 2048 + 17] {
+            let v: Vec<u32> = (0..n).map(|_| (rng.next_u64() % 7) as u32).collect();
+            let buf = g.upload_u32("scan", &v).unwrap();
+            let mut b = g.batch();
+            scan_exclusive(&mut b, &buf, n).unwrap();
+            b.submit().unwrap();
+            let got = g.read_u32(&buf, 0, n).unwrap();
+            let mut acc = 0u32;
+            let bad = v.iter().zip(&got).position(|(&x, &y)| {
+                let ok = y == acc;
+                acc += x;
+                !ok
+            });
+            assert_eq!(bad, None, "n = {n}: first wrong prefix at {bad:?}");
+        }
     }
 }

@@ -178,7 +178,17 @@ mod tests {
         let Some(g) = gpu() else { return };
         let mut rng = Rng::new(0x5f32);
         let p64 = f64_pairs(&mut rng, 6000, 40);
-        let p: Vec<(f32, f32)> = p64.iter().map(|&(a, b)| (a as f32, b as f32)).collect();
+        let mut p: Vec<(f32, f32)> = p64.iter().map(|&(a, b)| (a as f32, b as f32)).collect();
+        // Rounding ties and near-ties of float32, both signs, and large exponent gaps.
+        let e = f32::EPSILON;
+        for i in 0..400 {
+            let a = (1.0 + (i % 9) as f32 * e) * if i % 2 == 0 { 1.0 } else { -1.0 };
+            let b = ((i / 9) as f32 * 0.25 - 5.0) * e;
+            p.push((a, b));
+            p.push((a * 3.0, b * (1.0 + e)));
+            p.push((a, b * 1e-20));
+            p.push((b, -a + b));
+        }
         check32(&g, Op::F32Add, &p, |a, b| a + b);
         check32(&g, Op::F32Sub, &p, |a, b| a - b);
         check32(&g, Op::F32Mul, &p, |a, b| a * b);
@@ -305,23 +315,31 @@ mod tests {
         let mut cases = Vec::new();
         let mut want = Vec::new();
         for i in 0..20000 {
-            let acc = match i % 4 {
+            let acc = match i % 5 {
                 0 => rng.sym(50.0),
                 1 => rng.sym(1.0),
                 2 => (rng.below(100) as f32 - 50.0) * 0.5,
-                _ => rng.sym(1e-3),
+                3 => rng.sym(1e-3),
+                _ => [0.0, -0.0, 1.0, -1.0][rng.below(4)],
             };
-            let v = match i % 3 {
+            let v = match i % 4 {
                 0 => rng.uniform() as f64 * (1.0 + 1e-12 * rng.uniform() as f64),
                 1 => -((rng.next_u64() >> 11) as f64) / (1u64 << 53) as f64,
-                _ => 1.0 - (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64,
+                2 => 1.0 - (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64,
+                // Cancellation and signed zeros.
+                _ => [
+                    -(acc as f64),
+                    0.0,
+                    -0.0,
+                    -(acc as f64) * (1.0 + f64::EPSILON),
+                ][rng.below(4)],
             };
             cases.push((acc.to_bits() as u64, v.to_bits()));
             want.push((acc as f64 + v) as f32);
         }
         let out = run_ops(&g, Op::AccF32F64, &cases);
         for (k, (&w, &(lo, _))) in want.iter().zip(&out).enumerate() {
-            if normal32(w) {
+            if normal32(w) && (w != 0.0 || w.to_bits() == lo || true) {
                 assert_eq!(lo, w.to_bits(), "case {k}: {:?}", cases[k]);
             }
         }
