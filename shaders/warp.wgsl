@@ -4,8 +4,10 @@
 //   X0 = m0·xb + m1·y + m2 (likewise Y0, W0), w = W0 + m6·x1, w = 1/w (0 if w == 0),
 //   X = (X0 + m0·x1)·w, Y = (Y0 + m3·x1)·w, source = (cvRound(X), cvRound(Y)) saturated to
 // i16, 0 outside the source. The float64 arithmetic is emulated exactly (softfloat.wgsl).
-// Outputs: the network's image tensor [3, H, W] in BGR order through a lookup table of
-// f32(2·u/max − 1) (made on the CPU in float64), and optionally the warped pixels.
+// The terms that depend only on (row, block) or on x1 are computed once by `warp_prep` into
+// TAB (same operations, same order, so the same bits). Outputs: the network's image tensor
+// [3, H, W] in BGR order through a lookup table of f32(2·u/max − 1) (made on the CPU in
+// float64), and optionally the warped pixels.
 //!include common.wgsl
 //!include softfloat.wgsl
 
@@ -31,6 +33,8 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> OUT: array<f32>;
 // Warped pixels: 8-bit: r | g << 8 | b << 16 per pixel; 16-bit: r | g << 16, then b.
 @group(0) @binding(4) var<storage, read_write> IMG: array<u32>;
+// f64 words: (X0, Y0, W0) per (row, block), then (m0·x1, m3·x1, m6·x1) per x1 < BW.
+@group(0) @binding(5) var<storage, read_write> TAB: array<u32>;
 
 const WG: u32 = 256u;
 
@@ -45,6 +49,39 @@ fn lin(a: vec2<u32>, x: vec2<u32>, b: vec2<u32>, y: vec2<u32>, c: vec2<u32>) -> 
     return f64_add(f64_add(f64_mul(a, x), f64_mul(b, y)), c);
 }
 
+fn nblocks() -> u32 {
+    return (P.out_w + P.bw - 1u) / P.bw;
+}
+
+fn tab_put(i: u32, v: vec2<u32>) {
+    TAB[2u * i] = v.x;
+    TAB[2u * i + 1u] = v.y;
+}
+
+fn tab_get(i: u32) -> vec2<u32> {
+    return vec2<u32>(TAB[2u * i], TAB[2u * i + 1u]);
+}
+
+@compute @workgroup_size(WG)
+fn warp_prep(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = linear_wg(wid, nwg) * WG + lid;
+    let nb = nblocks();
+    let nbase = P.out_h * nb;
+    if (i < nbase) {
+        let y = i / nb;
+        let fxb = f64_from_u32((i - y * nb) * P.bw);
+        let fy = f64_from_u32(y);
+        tab_put(3u * i, lin(P.h0, fxb, P.h1, fy, P.h2));
+        tab_put(3u * i + 1u, lin(P.h3, fxb, P.h4, fy, P.h5));
+        tab_put(3u * i + 2u, lin(P.h6, fxb, P.h7, fy, P.h8));
+    } else if (i < nbase + P.bw) {
+        let fx1 = f64_from_u32(i - nbase);
+        tab_put(3u * i, f64_mul(P.h0, fx1));
+        tab_put(3u * i + 1u, f64_mul(P.h3, fx1));
+        tab_put(3u * i + 2u, f64_mul(P.h6, fx1));
+    }
+}
+
 @compute @workgroup_size(WG)
 fn warp(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let pix = linear_wg(wid, nwg) * WG + lid;
@@ -54,21 +91,18 @@ fn warp(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
     }
     let y = pix / P.out_w;
     let x = pix - y * P.out_w;
-    let xb = (x / P.bw) * P.bw;
-    let fxb = f64_from_u32(xb);
-    let fy = f64_from_u32(y);
-    let fx1 = f64_from_u32(x - xb);
-    let x0 = lin(P.h0, fxb, P.h1, fy, P.h2);
-    let y0 = lin(P.h3, fxb, P.h4, fy, P.h5);
-    let w0 = lin(P.h6, fxb, P.h7, fy, P.h8);
-    var w = f64_add(w0, f64_mul(P.h6, fx1));
+    let blk = x / P.bw;
+    let x1 = x - blk * P.bw;
+    let base = 3u * (y * nblocks() + blk);
+    let prod = 3u * (P.out_h * nblocks() + x1);
+    var w = f64_add(tab_get(base + 2u), tab_get(prod + 2u));
     if (f64_is0(w)) {
         w = vec2<u32>(0u, 0u);
     } else {
         w = f64_div(vec2<u32>(0u, 0x3ff00000u), w);
     }
-    let sx = f64_round_even_sat(f64_mul(f64_add(x0, f64_mul(P.h0, fx1)), w), -32768, 32767);
-    let sy = f64_round_even_sat(f64_mul(f64_add(y0, f64_mul(P.h3, fx1)), w), -32768, 32767);
+    let sx = f64_round_even_sat(f64_mul(f64_add(tab_get(base), tab_get(prod)), w), -32768, 32767);
+    let sy = f64_round_even_sat(f64_mul(f64_add(tab_get(base + 1u), tab_get(prod + 1u)), w), -32768, 32767);
     var r = 0u;
     var g = 0u;
     var b = 0u;

@@ -27,6 +27,12 @@ pub struct WarpArgs {
     /// OpenCV's pixels exactly.
     #[arg(long, default_value = "gpu", value_parser = ["gpu", "cpu"])]
     pub backend: String,
+    /// Print the time of warp + BGR tensor (median of --repeat runs; PNG decode and encode
+    /// excluded).
+    #[arg(long)]
+    pub timings: bool,
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
 }
 
 pub fn run(cmd: FrameCmd) -> Result<()> {
@@ -37,13 +43,24 @@ pub fn run(cmd: FrameCmd) -> Result<()> {
             let f = frames::load_frame(&a.frame)?;
             let r0 = cal.cam_rect0();
             let backend = crate::graph::Backend::from_name(&a.backend)?;
-            let (_, out) = crate::io::warp_gpu::warp_on(
-                &backend,
-                &f,
-                &h,
-                r0.width as usize,
-                r0.height as usize,
-            )?;
+            if a.repeat == 0 {
+                crate::bail!("--repeat must be at least 1");
+            }
+            let mut times = Vec::new();
+            let mut out = None;
+            for _ in 0..a.repeat {
+                let t = std::time::Instant::now();
+                let (_, img) = crate::io::warp_gpu::warp_on(
+                    &backend,
+                    &f,
+                    &h,
+                    r0.width as usize,
+                    r0.height as usize,
+                )?;
+                times.push(t.elapsed());
+                out = Some(img);
+            }
+            let out = out.ok_or_else(|| crate::err!("no run"))?;
             frames::save_png(&a.out, &out)?;
             println!(
                 "{} -> {} ({}x{})",
@@ -52,6 +69,15 @@ pub fn run(cmd: FrameCmd) -> Result<()> {
                 r0.width,
                 r0.height
             );
+            if a.timings {
+                times.sort();
+                println!(
+                    "timings ({}, median of {}): warp + BGR tensor (read back) {:.1} ms",
+                    backend.describe(),
+                    a.repeat,
+                    times[times.len() / 2].as_secs_f64() * 1e3
+                );
+            }
             Ok(())
         }
     }

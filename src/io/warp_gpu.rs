@@ -94,11 +94,20 @@ pub fn warp_device(
         depth,
         want_image as u32,
     ]);
+    let bw = frames::block_width(sw, sh);
+    let ntab = out_h * out_w.div_ceil(bw) + bw;
+    let tab = gpu.storage_buffer("warp terms", ntab as u64 * 24)?;
     let mut b = gpu.batch();
+    b.dispatch_at(
+        &Kernel::new("warp.wgsl", "warp_prep"),
+        &p,
+        &[(5, &tab)],
+        grid((ntab as u64).div_ceil(256))?,
+    )?;
     b.dispatch(
         &Kernel::new("warp.wgsl", "warp"),
         &p,
-        &[&src, &lut, &tensor, &img],
+        &[&src, &lut, &tensor, &img, &tab],
         grid((plane as u64).div_ceil(256))?,
     )?;
     b.submit()?;
