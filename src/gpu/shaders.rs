@@ -20,18 +20,32 @@ macro_rules! shader_table {
 }
 
 shader_table!(
+    "attention3d.wgsl",
     "common.wgsl",
+    "concat.wgsl",
     "conv2d.wgsl",
+    "conv3d.wgsl",
+    "conv3d_pack.wgsl",
+    "conv3d_sg.wgsl",
+    "convt3d.wgsl",
+    "convt3d_sg.wgsl",
     "elementwise.wgsl",
     "ev_rectify.wgsl",
     "ev_sort.wgsl",
     "ev_stack.wgsl",
     "ev_stats.wgsl",
     "ev_voxel.wgsl",
+    "norm.wgsl",
     "permute.wgsl",
+    "resize.wgsl",
     "scan.wgsl",
     "softfloat.wgsl",
     "softfloat_test.wgsl",
+    "softmax.wgsl",
+    "gwc.wgsl",
+    "lookup.wgsl",
+    "convex_up.wgsl",
+    "gru.wgsl",
     "warp.wgsl",
 );
 
