@@ -258,3 +258,28 @@ fn cli_backends_agree() {
     }
     assert!(outs[0] == outs[1], "gpu and cpu safetensors differ");
 }
+
+/// Why the warp kernel emulates float64 instead of using f32: even with correctly rounded
+/// f32 arithmetic (Rust's, stricter than WGSL's), evaluating OpenCV's expression in f32
+/// moves some source pixels on the dsec-mini homography, because several projected
+/// coordinates lie within ~1e-7 px of a rounding boundary.
+#[test]
+fn an_f32_warp_would_not_be_exact() {
+    let h = cal().h_left().unwrap();
+    let bw = frames::block_width(1440, 1080);
+    let m: Vec<f32> = h.iter().flatten().map(|&v| v as f32).collect();
+    let mut differ = 0;
+    for y in 0..480usize {
+        for x in 0..640usize {
+            let want = frames::warp_source(&h, x, y, bw);
+            let (xb, x1, yf) = ((x / bw * bw) as f32, (x % bw) as f32, y as f32);
+            let w = 1.0 / (m[6] * xb + m[7] * yf + m[8] + m[6] * x1);
+            let fx = (m[0] * xb + m[1] * yf + m[2] + m[0] * x1) * w;
+            let fy = (m[3] * xb + m[4] * yf + m[5] + m[3] * x1) * w;
+            let got = (fx.round_ties_even() as i64, fy.round_ties_even() as i64);
+            differ += (got != want) as usize;
+        }
+    }
+    eprintln!("f32 formulation: {differ} of 307200 source coordinates differ from float64");
+    assert!(differ > 0);
+}
