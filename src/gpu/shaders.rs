@@ -30,14 +30,23 @@ shader_table!(
     "convt3d.wgsl",
     "convt3d_sg.wgsl",
     "elementwise.wgsl",
+    "ev_rectify.wgsl",
+    "ev_sort.wgsl",
+    "ev_stack.wgsl",
+    "ev_stats.wgsl",
+    "ev_voxel.wgsl",
     "norm.wgsl",
     "permute.wgsl",
     "resize.wgsl",
+    "scan.wgsl",
+    "softfloat.wgsl",
+    "softfloat_test.wgsl",
     "softmax.wgsl",
     "gwc.wgsl",
     "lookup.wgsl",
     "convex_up.wgsl",
     "gru.wgsl",
+    "warp.wgsl",
 );
 
 /// The source of a shader: embedded, or read from `$BICMP_SHADER_DIR/<name>` when that
