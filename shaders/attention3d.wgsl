@@ -1,5 +1,5 @@
-// Windowed 3-D self-attention (spec §3.9), after the qkv projection (done by conv3d.wgsl as a
-// 1x1x1 conv with bias into a scratch [N, 3C, D, H0, W0]).
+// Windowed 3-D self-attention (spec §3.9), after the qkv projection (done by the conv3d
+// kernels as a 1x1x1 conv with bias into a scratch [N, 3C, D, H0, W0]).
 //
 // One workgroup per (image, window, head); invocation t is token t = (z*win + y)*win + x of
 // the window. Padded tokens (H or W beyond the input, zero-padded at the end) are not stored:
@@ -7,7 +7,9 @@
 // the window go to workgroup memory; each real query token computes its scores against all
 // keys, `dot * scale`, the -1000 mask when enabled (exactly one of the pair padded), a softmax
 // and the weighted sum of values, written to output channels [head*hd, head*hd + hd) at its
-// (uncropped) voxel. Padded query tokens are cropped, so they write nothing.
+// (uncropped) voxel. Padded query tokens are cropped, so they write nothing. Per-token vectors
+// are unrolled vec4 registers (HQ of them) and the scores are recomputed in the second pass:
+// lavapipe keeps local arrays indexed in loops in memory.
 //!include common.wgsl
 
 struct Params {
@@ -23,11 +25,28 @@ struct Params {
 @group(0) @binding(3) var<storage, read_write> Y: array<f32>;
 
 const MAX_TOK: u32 = 64u;
-const MAX_HD: u32 = 16u;
+// Head dim in vec4s, ceil(hd / 4) (set by the op; channels past hd read as 0).
+const HQ: u32 = 2u;
 
-var<workgroup> Ks: array<f32, MAX_TOK * MAX_HD>;
-var<workgroup> Vs: array<f32, MAX_TOK * MAX_HD>;
+var<workgroup> Ks: array<vec4<f32>, MAX_TOK * HQ>;
+var<workgroup> Vs: array<vec4<f32>, MAX_TOK * HQ>;
 var<workgroup> Pad: array<u32, MAX_TOK>;
+
+// Channel c0 + j of a token: the projection at `vox`, the bias for a padded token, 0 past hd.
+fn feat(base: u32, c0: u32, j: u32, padded: bool, vox: u32, dhw: u32) -> f32 {
+    if (j >= P.hd) {
+        return 0.0;
+    }
+    if (padded) {
+        return Bias[c0 + j];
+    }
+    return QKV[base + (c0 + j) * dhw + vox];
+}
+
+fn feat4(base: u32, c0: u32, q: u32, padded: bool, vox: u32, dhw: u32) -> vec4<f32> {
+    return vec4<f32>(feat(base, c0, 4u * q, padded, vox, dhw), feat(base, c0, 4u * q + 1u, padded, vox, dhw),
+                     feat(base, c0, 4u * q + 2u, padded, vox, dhw), feat(base, c0, 4u * q + 3u, padded, vox, dhw));
+}
 
 @compute @workgroup_size(MAX_TOK)
 fn main(@builtin(local_invocation_index) lid: u32,
@@ -51,31 +70,20 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let gw = wx * P.win + lid % P.win;
     let padded = gh >= P.h0 || gw >= P.w0;
     let dhw = P.d * P.h0 * P.w0;
-    let vox = (gd * P.h0 + gh) * P.w0 + gw;
+    let vox = select((gd * P.h0 + gh) * P.w0 + gw, 0u, padded);
     let base = img * 3u * P.c * dhw;
     let qc = head * P.hd;
-    let kc = P.c + qc;
-    let vc = 2u * P.c + qc;
 
-    var q: array<f32, MAX_HD>;
+    // q, k, v of this token as HQ vec4s (straight-line registers).
+//!for q in 0..HQ
+    var q{q} = vec4<f32>(0.0);
+//!end
     if (live) {
-        for (var j = 0u; j < P.hd; j++) {
-            var qv: f32;
-            var kv: f32;
-            var vv: f32;
-            if (padded) {
-                qv = Bias[qc + j];
-                kv = Bias[kc + j];
-                vv = Bias[vc + j];
-            } else {
-                qv = QKV[base + (qc + j) * dhw + vox];
-                kv = QKV[base + (kc + j) * dhw + vox];
-                vv = QKV[base + (vc + j) * dhw + vox];
-            }
-            q[j] = qv;
-            Ks[lid * MAX_HD + j] = kv;
-            Vs[lid * MAX_HD + j] = vv;
-        }
+//!for q in 0..HQ
+        q{q} = feat4(base, qc, {q}u, padded, vox, dhw);
+        Ks[lid * HQ + {q}u] = feat4(base, P.c + qc, {q}u, padded, vox, dhw);
+        Vs[lid * HQ + {q}u] = feat4(base, 2u * P.c + qc, {q}u, padded, vox, dhw);
+//!end
         Pad[lid] = select(0u, 1u, padded);
     }
     workgroupBarrier();
@@ -83,39 +91,47 @@ fn main(@builtin(local_invocation_index) lid: u32,
         return;
     }
 
-    var s: array<f32, MAX_TOK>;
-    var mx = -3.0e38;
+    // softmax(q k^T * scale + M) v in two passes over the keys (max, then exp-weighted sums),
+    // recomputing the scores instead of keeping them in a local array.
     let me = select(0u, 1u, padded);
+    var mx = -3.0e38;
     for (var u = 0u; u < P.tok; u++) {
-        var dot = 0.0;
-        for (var j = 0u; j < P.hd; j++) {
-            dot = fma(q[j], Ks[u * MAX_HD + j], dot);
-        }
-        var sc = dot * P.scale;
+        var dot_ = 0.0;
+//!for q in 0..HQ
+        dot_ += dot(q{q}, Ks[u * HQ + {q}u]);
+//!end
+        var sc = dot_ * P.scale;
         if (P.masked != 0u && Pad[u] != me) {
             sc += -1000.0;
         }
-        s[u] = sc;
         mx = max(mx, sc);
     }
     var sum = 0.0;
+//!for q in 0..HQ
+    var o{q} = vec4<f32>(0.0);
+//!end
     for (var u = 0u; u < P.tok; u++) {
-        let e = exp(s[u] - mx);
-        s[u] = e;
+        var dot_ = 0.0;
+//!for q in 0..HQ
+        dot_ += dot(q{q}, Ks[u * HQ + {q}u]);
+//!end
+        var sc = dot_ * P.scale;
+        if (P.masked != 0u && Pad[u] != me) {
+            sc += -1000.0;
+        }
+        let e = exp(sc - mx);
         sum += e;
+//!for q in 0..HQ
+        o{q} = fma(vec4<f32>(e), Vs[u * HQ + {q}u], o{q});
+//!end
     }
-    var o: array<f32, MAX_HD>;
-    for (var j = 0u; j < P.hd; j++) {
-        o[j] = 0.0;
-    }
-    for (var u = 0u; u < P.tok; u++) {
-        let a = s[u] / sum;
-        for (var j = 0u; j < P.hd; j++) {
-            o[j] = fma(a, Vs[u * MAX_HD + j], o[j]);
+    let y_base = img * P.c * dhw + vox;
+//!for q in 0..HQ
+    for (var e = 0u; e < 4u; e++) {
+        let j = {q}u * 4u + e;
+        if (j < P.hd) {
+            Y[y_base + (qc + j) * dhw] = o{q}[e] / sum;
         }
     }
-    let y_base = img * P.c * dhw;
-    for (var j = 0u; j < P.hd; j++) {
-        Y[y_base + (qc + j) * dhw + vox] = o[j];
-    }
+//!end
 }

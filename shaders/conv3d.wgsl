@@ -29,8 +29,11 @@ struct Params {
 
 const TM: u32 = 4u;
 const TN: u32 = 64u;
-const RM: u32 = 8u;
-const RN: u32 = 4u;
+// Rows and columns per invocation: RM = 4 * RQ, RN = 4 * CQ.
+const RQ: u32 = 2u;
+const CQ: u32 = 1u;
+const RM: u32 = 4u * RQ;
+const RN: u32 = 4u * CQ;
 const BK: u32 = 8u;
 // B-tile columns each invocation loads: BN / NT when BN > NT, else 1 (set by the op).
 const CPT: u32 = 1u;
@@ -44,10 +47,32 @@ const KSTEP: u32 = NT / LW;
 const RPC: u32 = BK / KSTEP;
 
 // Tiles as vec4 rows: invocation (ty, tx) owns the RM rows ty*RM.. and RN columns tx*RN.., so
-// its operands are RM/4 + RN/4 vec4 loads per k (lavapipe gathers workgroup loads lane by
-// lane, so 4 floats per load quarter the gathers). RM and RN must be multiples of 4.
+// its operands are RQ + CQ vec4 loads per k (lavapipe gathers workgroup loads lane by lane,
+// so 4 floats per load quarter the gathers); accumulators are unrolled vec4 registers.
 var<workgroup> As: array<vec4<f32>, BK * BM / 4>;
 var<workgroup> Bs: array<vec4<f32>, BK * BN / 4>;
+
+// Epilogue for output channel m, voxels p .. p+3: + bias, + residual, activation; channels
+// past Cout and voxels past the end are skipped.
+fn store4(y_base: u32, m: u32, p: u32, v: vec4<f32>) {
+    if (m >= P.cout) {
+        return;
+    }
+    var bias = 0.0;
+    if (P.has_bias != 0u) {
+        bias = Bias[m];
+    }
+    for (var e = 0u; e < 4u; e++) {
+        if (p + e < P.n_pix) {
+            let o = y_base + m * P.n_pix + p + e;
+            var r = v[e] + bias;
+            if (P.has_res != 0u) {
+                r += Res[o];
+            }
+            Y[o] = activate(r, P.act, P.alpha);
+        }
+    }
+}
 
 @compute @workgroup_size(NT)
 fn main(@builtin(local_invocation_index) lid: u32,
@@ -68,45 +93,36 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let kk0 = lid / LW;
 
     // The output voxels of this invocation's B-tile columns, as the input corner of their window.
-    var cz: array<i32, CPT>;
-    var cy: array<i32, CPT>;
-    var cx: array<i32, CPT>;
-    var cok: array<bool, CPT>;
-    for (var c = 0u; c < CPT; c++) {
-        let pp = p0 + lid % LW + c * LW;
-        cok[c] = pp < P.n_pix;
-        let ox = pp % P.ow;
-        let t = pp / P.ow;
-        let oy = t % P.oh;
-        let oz = t / P.oh;
-        cz[c] = i32(oz * P.s) - i32(P.p);
-        cy[c] = i32(oy * P.s) - i32(P.p);
-        cx[c] = i32(ox * P.s) - i32(P.p);
-    }
+//!for c in 0..CPT
+    let pp{c} = p0 + lid % LW + {c}u * LW;
+    let cok{c} = pp{c} < P.n_pix;
+    let cx{c} = i32((pp{c} % P.ow) * P.s) - i32(P.p);
+    let cy{c} = i32(((pp{c} / P.ow) % P.oh) * P.s) - i32(P.p);
+    let cz{c} = i32((pp{c} / P.ow / P.oh) * P.s) - i32(P.p);
+//!end
 
-    var acc: array<vec4<f32>, RM * RN / 4>;
-    for (var i = 0u; i < RM * RN / 4u; i++) {
-        acc[i] = vec4<f32>(0.0);
-    }
+    // acc_{i}_{c}_{j}: row ty*RM + 4i + c, columns tx*RN + 4j .. 4j+3.
+//!for i in 0..RQ
+//!for c in 0..4
+//!for j in 0..CQ
+    var acc_{i}_{c}_{j} = vec4<f32>(0.0);
+//!end
+//!end
+//!end
 
-    var off: array<u32, CPT>;
-    var ok: array<bool, CPT>;
     let khw = P.kh * P.kw;
     for (var tap = 0u; tap < P.taps; tap++) {
         let a = tap / khw;
         let r = tap - a * khw;
         let b = r / P.kw;
         let cc = r - b * P.kw;
-        for (var c = 0u; c < CPT; c++) {
-            let iz = cz[c] + i32(a);
-            let iy = cy[c] + i32(b);
-            let ix = cx[c] + i32(cc);
-            ok[c] = cok[c] && iz >= 0 && iz < i32(P.d) && iy >= 0 && iy < i32(P.h) && ix >= 0 && ix < i32(P.w);
-            off[c] = 0u;
-            if (ok[c]) {
-                off[c] = x_base + u32(iz) * hw + u32(iy) * P.w + u32(ix);
-            }
-        }
+//!for c in 0..CPT
+        let iz{c} = cz{c} + i32(a);
+        let iy{c} = cy{c} + i32(b);
+        let ix{c} = cx{c} + i32(cc);
+        let ok{c} = cok{c} && iz{c} >= 0 && iz{c} < i32(P.d) && iy{c} >= 0 && iy{c} < i32(P.h) && ix{c} >= 0 && ix{c} < i32(P.w);
+        let off{c} = select(0u, x_base + u32(iz{c}) * hw + u32(iy{c}) * P.w + u32(ix{c}), ok{c});
+//!end
         for (var ci0 = 0u; ci0 < P.cin; ci0 += BK) {
             // Weights: As[kk][mm] = W[m0 + mm, ci0 + kk, tap].
             for (var i = lid; i < BK * BM; i += NT) {
@@ -121,61 +137,44 @@ fn main(@builtin(local_invocation_index) lid: u32,
                 As[(kk * BM + mm) / 4u][mm % 4u] = v;
             }
             // Input: Bs[kk][nn] = X[ci0 + kk, voxel of column nn shifted by the tap].
-            for (var c = 0u; c < CPT; c++) {
-                let nn = lid % LW + c * LW;
-                for (var j = 0u; j < RPC; j++) {
-                    let kk = kk0 + j * KSTEP;
-                    let ci = ci0 + kk;
-                    var v = 0.0;
-                    if (ok[c] && ci < P.cin) {
-                        v = X[off[c] + ci * dhw];
-                    }
-                    Bs[(kk * BN + nn) / 4u][nn % 4u] = v;
+//!for c in 0..CPT
+            for (var j = 0u; j < RPC; j++) {
+                let kk = kk0 + j * KSTEP;
+                let ci = ci0 + kk;
+                var v = 0.0;
+                if (ok{c} && ci < P.cin) {
+                    v = X[off{c} + ci * dhw];
                 }
+                let nn = lid % LW + {c}u * LW;
+                Bs[(kk * BN + nn) / 4u][nn % 4u] = v;
             }
+//!end
             workgroupBarrier();
             for (var kk = 0u; kk < BK; kk++) {
-                var av: array<vec4<f32>, RM / 4>;
-                var bv: array<vec4<f32>, RN / 4>;
-                for (var i = 0u; i < RM / 4u; i++) {
-                    av[i] = As[kk * (BM / 4u) + ty * (RM / 4u) + i];
-                }
-                for (var j = 0u; j < RN / 4u; j++) {
-                    bv[j] = Bs[kk * (BN / 4u) + tx * (RN / 4u) + j];
-                }
-                for (var i = 0u; i < RM; i++) {
-                    let a = vec4<f32>(av[i / 4u][i % 4u]);
-                    for (var j = 0u; j < RN / 4u; j++) {
-                        acc[i * (RN / 4u) + j] = fma(a, bv[j], acc[i * (RN / 4u) + j]);
-                    }
-                }
+//!for i in 0..RQ
+                let a{i} = As[kk * (BM / 4u) + ty * RQ + {i}u];
+//!end
+//!for j in 0..CQ
+                let b{j} = Bs[kk * (BN / 4u) + tx * CQ + {j}u];
+//!end
+//!for i in 0..RQ
+//!for c in 0..4
+//!for j in 0..CQ
+                acc_{i}_{c}_{j} = fma(vec4<f32>(a{i}[{c}]), b{j}, acc_{i}_{c}_{j});
+//!end
+//!end
+//!end
             }
             workgroupBarrier();
         }
     }
 
     let y_base = img * P.cout * P.n_pix;
-    for (var i = 0u; i < RM; i++) {
-        let m = m0 + ty * RM + i;
-        if (m >= P.cout) {
-            continue;
-        }
-        var bias = 0.0;
-        if (P.has_bias != 0u) {
-            bias = Bias[m];
-        }
-        for (var j = 0u; j < RN; j++) {
-            let pp = p0 + tx * RN + j;
-            if (pp >= P.n_pix) {
-                continue;
-            }
-            let o = y_base + m * P.n_pix + pp;
-            var v = acc[i * (RN / 4u) + j / 4u][j % 4u] + bias;
-            if (P.has_res != 0u) {
-                v += Res[o];
-            }
-            Y[o] = activate(v, P.act, P.alpha);
-        }
-    }
+//!for i in 0..RQ
+//!for c in 0..4
+//!for j in 0..CQ
+    store4(y_base, m0 + ty * RM + {i}u * 4u + {c}u, p0 + tx * RN + {j}u * 4u, acc_{i}_{c}_{j});
+//!end
+//!end
+//!end
 }
-

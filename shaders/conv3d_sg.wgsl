@@ -4,17 +4,16 @@
 // Wp[k, co] * X[ci, p shifted by the tap] (zero padding). No workgroup memory, no barriers.
 //
 // Per k, lane l of a subgroup loads one vec4 of packed weights (channels m0 + 4l .. 4l+3) and
-// its input value; the BM weights then reach every lane through subgroupBroadcast. So an
-// invocation issues 2 loads for BM multiply-adds (BM = 32: more accumulators spill on
-// lavapipe and run slower). This is what lavapipe needs (it
-// runs a subgroup as one 8-wide SIMD thread and executes every load lane by lane, so the load
-// count, not the FMA count, sets the speed; it also keeps per-invocation arrays with dynamic
-// indices in memory, hence one voxel per invocation and fully unrolled channel rows), and on
-// GPUs the loads are coalesced and the broadcasts are shuffles.
+// its input value; the BM weights then reach every lane through subgroupBroadcast, so an
+// invocation issues 2 loads for BM multiply-adds. That is what lavapipe needs: it runs a
+// subgroup as one 8-wide SIMD thread and executes loads lane by lane, so the load count, not
+// the FMA count, sets the speed (it also keeps local arrays indexed in loops in memory, hence
+// one voxel per invocation and accumulators as unrolled vec4 registers; BM = 32 is the sweet
+// spot). On GPUs the loads are coalesced and the broadcasts are shuffles.
 //
-// conv3d_pack.wgsl `pack_conv` (run first, into a scratch buffer) lays the weight [Cout, Cin, taps] out as
-// Wp[k = tap * Cin + ci][co], Cout padded with zeros to a multiple of BM.
-// Epilogue: + bias[co], + residual, then the activation.
+// conv3d_pack.wgsl `pack_conv` (run first, into a scratch buffer) lays the weight
+// [Cout, Cin, taps] out as Wp[k = tap * Cin + ci][co], Cout padded with zeros to a multiple of
+// BM. Epilogue: + bias[co], + residual, then the activation.
 //!include common.wgsl
 
 struct Params {
@@ -34,34 +33,26 @@ struct Params {
 @group(0) @binding(4) var<storage, read> Res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
-// Output channels per invocation (8, 16 or 32) and invocations per workgroup.
-const BM: u32 = 32u;
+// Output channels per invocation, BM = 4 * BQ (8, 16 or 32), and invocations per workgroup.
+const BQ: u32 = 8u;
+const BM: u32 = 4u * BQ;
 const NT: u32 = 64u;
-// Lanes holding one vec4 of weights each (rows 4l .. 4l+3).
-const WL: u32 = BM / 4u;
 
-// acc[4q + c] += b[c] * xv.
-fn rows4(q: u32, b: vec4<f32>, xv: f32, acc: ptr<function, array<f32, BM>>) {
-    (*acc)[4u * q] = fma(b.x, xv, (*acc)[4u * q]);
-    (*acc)[4u * q + 1u] = fma(b.y, xv, (*acc)[4u * q + 1u]);
-    (*acc)[4u * q + 2u] = fma(b.z, xv, (*acc)[4u * q + 2u]);
-    (*acc)[4u * q + 3u] = fma(b.w, xv, (*acc)[4u * q + 3u]);
-}
-
-// acc += (the BM weights held by lanes 0 .. WL-1 as vec4s) * xv.
-fn rows(wv: vec4<f32>, xv: f32, acc: ptr<function, array<f32, BM>>) {
-    rows4(0u, subgroupBroadcast(wv, 0u), xv, acc);
-    rows4(1u, subgroupBroadcast(wv, 1u), xv, acc);
-    if (BM > 8u) {
-        rows4(2u, subgroupBroadcast(wv, 2u), xv, acc);
-        rows4(3u, subgroupBroadcast(wv, 3u), xv, acc);
+// Epilogue for output channel m at output index o (row stride n): + bias, + residual,
+// activation; channels past Cout are skipped.
+fn store(m: u32, o: u32, n: u32, v0: f32) {
+    if (m >= P.cout) {
+        return;
     }
-    if (BM > 16u) {
-        rows4(4u, subgroupBroadcast(wv, 4u), xv, acc);
-        rows4(5u, subgroupBroadcast(wv, 5u), xv, acc);
-        rows4(6u, subgroupBroadcast(wv, 6u), xv, acc);
-        rows4(7u, subgroupBroadcast(wv, 7u), xv, acc);
+    var v = v0;
+    if (P.has_bias != 0u) {
+        v += Bias[m];
     }
+    let i = o + m * n;
+    if (P.has_res != 0u) {
+        v += Res[i];
+    }
+    Y[i] = activate(v, P.act, P.alpha);
 }
 
 @compute @workgroup_size(NT)
@@ -80,7 +71,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let dhw = P.d * hw;
     let x_base = img * P.cin * dhw;
     // This lane's vec4 of each packed weight row, and the row length in vec4s.
-    let wl = m0 / 4u + sid % WL;
+    let wl = m0 / 4u + sid % BQ;
     let wrow = P.coutp / 4u;
 
     // The input corner of this invocation's output voxel's window.
@@ -93,10 +84,11 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let cy = i32(oy * P.s) - i32(P.p);
     let cx = i32(ox * P.s) - i32(P.p);
 
-    var acc: array<f32, BM>;
-    for (var i = 0u; i < BM; i++) {
-        acc[i] = 0.0;
-    }
+    // Channels m0 + 4q .. 4q+3 in acc{q}: straight-line code with vector registers (lavapipe
+    // keeps local arrays indexed in loops in memory).
+//!for q in 0..BQ
+    var acc{q} = vec4<f32>(0.0);
+//!end
 
     let khw = P.kh * P.kw;
     for (var tap = 0u; tap < P.taps; tap++) {
@@ -114,8 +106,12 @@ fn main(@builtin(local_invocation_index) lid: u32,
         for (var ci = 0u; ci < P.cin; ci++) {
             let xv = select(0.0, X[xo], ok);
             xo += step;
-            rows(Wp[wk], xv, &acc);
+            let wv = Wp[wk];
             wk += wrow;
+            let xx = vec4<f32>(xv);
+//!for q in 0..BQ
+            acc{q} = fma(subgroupBroadcast(wv, {q}u), xx, acc{q});
+//!end
         }
     }
 
@@ -123,20 +119,10 @@ fn main(@builtin(local_invocation_index) lid: u32,
         return;
     }
     let y_base = img * P.cout * P.n_pix + pp;
-    for (var i = 0u; i < BM; i++) {
-        let m = m0 + i;
-        if (m >= P.cout) {
-            break;
-        }
-        var bias = 0.0;
-        if (P.has_bias != 0u) {
-            bias = Bias[m];
-        }
-        let o = y_base + m * P.n_pix;
-        var v = acc[i] + bias;
-        if (P.has_res != 0u) {
-            v += Res[o];
-        }
-        Y[o] = activate(v, P.act, P.alpha);
-    }
+//!for q in 0..BQ
+    store(m0 + {q}u * 4u, y_base, P.n_pix, acc{q}.x);
+    store(m0 + {q}u * 4u + 1u, y_base, P.n_pix, acc{q}.y);
+    store(m0 + {q}u * 4u + 2u, y_base, P.n_pix, acc{q}.z);
+    store(m0 + {q}u * 4u + 3u, y_base, P.n_pix, acc{q}.w);
+//!end
 }

@@ -5,8 +5,9 @@
 // 8 parity sub-convolutions (pz, py, px), each over the n_in input positions m with 1..8 taps;
 // no work is spent on taps that don't hit an integer input index, and no atomics are needed.
 //
-// Each sub-convolution is an implicit GEMM with the tiling of conv3d.wgsl: C[co, m] =
-// sum over (tap, ci) of W[ci, co, a, b, c] * X[ci, m + off(tap)], K tap-outer, channel-inner.
+// The portable kernel (convt3d_sg.wgsl is used where the adapter has subgroups): each
+// sub-convolution is an implicit GEMM with the tiling of conv3d.wgsl, C[co, m] = sum over
+// (tap, ci) of W[ci, co, a, b, c] * X[ci, m + off(tap)], K tap-outer, channel-inner.
 // Weights are laid out [Cin, Cout, 3, 3, 3] (PyTorch's ConvTranspose order).
 // workgroup_id.z = image * 8 + parity. Epilogue: + bias, + residual, activation.
 //!include common.wgsl
@@ -27,19 +28,28 @@ struct Params {
 
 const TM: u32 = 4u;
 const TN: u32 = 64u;
-const RM: u32 = 8u;
-const RN: u32 = 4u;
+// Rows and columns per invocation: RM = 4 * RQ, RN = 4 * CQ.
+const RQ: u32 = 2u;
+const CQ: u32 = 1u;
+const RM: u32 = 4u * RQ;
+const RN: u32 = 4u * CQ;
 const BK: u32 = 8u;
+// B-tile columns each invocation loads: BN / NT when BN > NT, else 1 (set by the op).
 const CPT: u32 = 1u;
 const NT: u32 = TM * TN;
 const BM: u32 = TM * RM;
 const BN: u32 = TN * RN;
+// Invocations per loaded B row (min(BN, NT)), row step between an invocation's loads, loads
+// per column. The op checks NT % LW == 0 and BK % KSTEP == 0.
 const LW: u32 = BN / CPT;
 const KSTEP: u32 = NT / LW;
 const RPC: u32 = BK / KSTEP;
 
-var<workgroup> As: array<f32, BK * BM>;
-var<workgroup> Bs: array<f32, BK * BN>;
+// Tiles as vec4 rows: invocation (ty, tx) owns the RM rows ty*RM.. and RN columns tx*RN.., so
+// its operands are RQ + CQ vec4 loads per k (lavapipe gathers workgroup loads lane by lane,
+// so 4 floats per load quarter the gathers); accumulators are unrolled vec4 registers.
+var<workgroup> As: array<vec4<f32>, BK * BM / 4>;
+var<workgroup> Bs: array<vec4<f32>, BK * BN / 4>;
 
 // Tap j (0 or 1) of an axis with output parity `par`: (kernel index, input offset).
 fn axis_tap(par: u32, j: u32) -> vec2<u32> {
@@ -50,6 +60,35 @@ fn axis_tap(par: u32, j: u32) -> vec2<u32> {
         return vec2<u32>(0u, 1u);
     }
     return vec2<u32>(2u, 0u);
+}
+
+// Epilogue for output channel m, input positions p .. p+3 of parity (pz, py, px): + bias,
+// + residual, activation at output voxel (2mz + pz, 2my + py, 2mx + px); channels past Cout
+// and positions past the end are skipped.
+fn store4(y_base: u32, par: vec3<u32>, m: u32, p: u32, v: vec4<f32>) {
+    if (m >= P.cout) {
+        return;
+    }
+    var bias = 0.0;
+    if (P.has_bias != 0u) {
+        bias = Bias[m];
+    }
+    let o_vox = 8u * P.d * P.h * P.w;
+    for (var e = 0u; e < 4u; e++) {
+        let pp = p + e;
+        if (pp < P.n_pix) {
+            let mx = pp % P.w;
+            let my = (pp / P.w) % P.h;
+            let mz = pp / P.w / P.h;
+            let vox = ((2u * mz + par.x) * 2u * P.h + 2u * my + par.y) * 2u * P.w + 2u * mx + par.z;
+            let o = y_base + m * o_vox + vox;
+            var r = v[e] + bias;
+            if (P.has_res != 0u) {
+                r += Res[o];
+            }
+            Y[o] = activate(r, P.act, P.alpha);
+        }
+    }
 }
 
 @compute @workgroup_size(NT)
@@ -66,10 +105,9 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let py = (par / 2u) % 2u;
     let px = par % 2u;
     // Taps per axis: 1 for even outputs, 2 for odd ones.
-    let nz = 1u + pz;
     let ny = 1u + py;
     let nx = 1u + px;
-    let taps = nz * ny * nx;
+    let taps = (1u + pz) * ny * nx;
 
     let m0 = (tile / P.tiles_n) * BM;
     let p0 = (tile % P.tiles_n) * BN;
@@ -80,115 +118,89 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let x_base = img * P.cin * dhw;
     let kk0 = lid / LW;
 
-    var cz: array<u32, CPT>;
-    var cy: array<u32, CPT>;
-    var cx: array<u32, CPT>;
-    var cok: array<bool, CPT>;
-    for (var c = 0u; c < CPT; c++) {
-        let pp = p0 + lid % LW + c * LW;
-        cok[c] = pp < P.n_pix;
-        cx[c] = pp % P.w;
-        let t = pp / P.w;
-        cy[c] = t % P.h;
-        cz[c] = t / P.h;
-    }
+    // The input positions m of this invocation's B-tile columns.
+//!for c in 0..CPT
+    let pp{c} = p0 + lid % LW + {c}u * LW;
+    let cok{c} = pp{c} < P.n_pix;
+    let cx{c} = pp{c} % P.w;
+    let cy{c} = (pp{c} / P.w) % P.h;
+    let cz{c} = pp{c} / P.w / P.h;
+//!end
 
-    var acc: array<f32, RM * RN>;
-    for (var i = 0u; i < RM * RN; i++) {
-        acc[i] = 0.0;
-    }
+    // acc_{i}_{c}_{j}: row ty*RM + 4i + c, columns tx*RN + 4j .. 4j+3.
+//!for i in 0..RQ
+//!for c in 0..4
+//!for j in 0..CQ
+    var acc_{i}_{c}_{j} = vec4<f32>(0.0);
+//!end
+//!end
+//!end
 
-    var off: array<u32, CPT>;
-    var ok: array<bool, CPT>;
     for (var tap = 0u; tap < taps; tap++) {
         let tz = axis_tap(pz, tap / (ny * nx));
         let tyy = axis_tap(py, (tap / nx) % ny);
         let txx = axis_tap(px, tap % nx);
         let widx = (tz.x * 3u + tyy.x) * 3u + txx.x;
-        for (var c = 0u; c < CPT; c++) {
-            let iz = cz[c] + tz.y;
-            let iy = cy[c] + tyy.y;
-            let ix = cx[c] + txx.y;
-            ok[c] = cok[c] && iz < P.d && iy < P.h && ix < P.w;
-            off[c] = 0u;
-            if (ok[c]) {
-                off[c] = x_base + iz * hw + iy * P.w + ix;
-            }
-        }
+//!for c in 0..CPT
+        let iz{c} = cz{c} + tz.y;
+        let iy{c} = cy{c} + tyy.y;
+        let ix{c} = cx{c} + txx.y;
+        let ok{c} = cok{c} && iz{c} < P.d && iy{c} < P.h && ix{c} < P.w;
+        let off{c} = select(0u, x_base + iz{c} * hw + iy{c} * P.w + ix{c}, ok{c});
+//!end
         for (var ci0 = 0u; ci0 < P.cin; ci0 += BK) {
             // Weights: As[kk][mm] = W[ci0 + kk, m0 + mm, tap].
             for (var i = lid; i < BK * BM; i += NT) {
-                let mm = i % BM;
-                let kk = i / BM;
+                let kk = i % BK;
+                let mm = i / BK;
                 let m = m0 + mm;
                 let ci = ci0 + kk;
                 var v = 0.0;
                 if (m < P.cout && ci < P.cin) {
                     v = Wt[(ci * P.cout + m) * 27u + widx];
                 }
-                As[kk * BM + mm] = v;
+                As[(kk * BM + mm) / 4u][mm % 4u] = v;
             }
-            for (var c = 0u; c < CPT; c++) {
-                let nn = lid % LW + c * LW;
-                for (var j = 0u; j < RPC; j++) {
-                    let kk = kk0 + j * KSTEP;
-                    let ci = ci0 + kk;
-                    var v = 0.0;
-                    if (ok[c] && ci < P.cin) {
-                        v = X[off[c] + ci * dhw];
-                    }
-                    Bs[kk * BN + nn] = v;
+            // Input: Bs[kk][nn] = X[ci0 + kk, position of column nn shifted by the tap].
+//!for c in 0..CPT
+            for (var j = 0u; j < RPC; j++) {
+                let kk = kk0 + j * KSTEP;
+                let ci = ci0 + kk;
+                var v = 0.0;
+                if (ok{c} && ci < P.cin) {
+                    v = X[off{c} + ci * dhw];
                 }
+                let nn = lid % LW + {c}u * LW;
+                Bs[(kk * BN + nn) / 4u][nn % 4u] = v;
             }
+//!end
             workgroupBarrier();
             for (var kk = 0u; kk < BK; kk++) {
-                var av: array<f32, RM>;
-                var bv: array<f32, RN>;
-                for (var i = 0u; i < RM; i++) {
-                    av[i] = As[kk * BM + ty + i * TM];
-                }
-                for (var j = 0u; j < RN; j++) {
-                    bv[j] = Bs[kk * BN + tx + j * TN];
-                }
-                for (var i = 0u; i < RM; i++) {
-                    for (var j = 0u; j < RN; j++) {
-                        acc[i * RN + j] = fma(av[i], bv[j], acc[i * RN + j]);
-                    }
-                }
+//!for i in 0..RQ
+                let a{i} = As[kk * (BM / 4u) + ty * RQ + {i}u];
+//!end
+//!for j in 0..CQ
+                let b{j} = Bs[kk * (BN / 4u) + tx * CQ + {j}u];
+//!end
+//!for i in 0..RQ
+//!for c in 0..4
+//!for j in 0..CQ
+                acc_{i}_{c}_{j} = fma(vec4<f32>(a{i}[{c}]), b{j}, acc_{i}_{c}_{j});
+//!end
+//!end
+//!end
             }
             workgroupBarrier();
         }
     }
 
-    // Output voxel of input position m for this parity: (2mz + pz, 2my + py, 2mx + px).
-    let oh = 2u * P.h;
-    let ow = 2u * P.w;
-    let o_vox = 8u * dhw;
-    let y_base = img * P.cout * o_vox;
-    for (var j = 0u; j < RN; j++) {
-        let pp = p0 + tx + j * TN;
-        if (pp >= P.n_pix) {
-            continue;
-        }
-        let mx = pp % P.w;
-        let t = pp / P.w;
-        let my = t % P.h;
-        let mz = t / P.h;
-        let vox = ((2u * mz + pz) * oh + 2u * my + py) * ow + 2u * mx + px;
-        for (var i = 0u; i < RM; i++) {
-            let m = m0 + ty + i * TM;
-            if (m >= P.cout) {
-                continue;
-            }
-            var v = acc[i * RN + j];
-            if (P.has_bias != 0u) {
-                v += Bias[m];
-            }
-            let o = y_base + m * o_vox + vox;
-            if (P.has_res != 0u) {
-                v += Res[o];
-            }
-            Y[o] = activate(v, P.act, P.alpha);
-        }
-    }
+    let y_base = img * P.cout * 8u * dhw;
+    let pv = vec3<u32>(pz, py, px);
+//!for i in 0..RQ
+//!for c in 0..4
+//!for j in 0..CQ
+    store4(y_base, pv, m0 + ty * RM + {i}u * 4u + {c}u, p0 + tx * RN + {j}u * 4u, acc_{i}_{c}_{j});
+//!end
+//!end
+//!end
 }

@@ -26,30 +26,26 @@ struct Params {
 @group(0) @binding(4) var<storage, read> Res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
-const BM: u32 = 32u;
+// Output channels per invocation, BM = 4 * BQ (8, 16 or 32), and invocations per workgroup.
+const BQ: u32 = 8u;
+const BM: u32 = 4u * BQ;
 const NT: u32 = 64u;
-const WL: u32 = BM / 4u;
 
-fn rows4(q: u32, b: vec4<f32>, xv: f32, acc: ptr<function, array<f32, BM>>) {
-    (*acc)[4u * q] = fma(b.x, xv, (*acc)[4u * q]);
-    (*acc)[4u * q + 1u] = fma(b.y, xv, (*acc)[4u * q + 1u]);
-    (*acc)[4u * q + 2u] = fma(b.z, xv, (*acc)[4u * q + 2u]);
-    (*acc)[4u * q + 3u] = fma(b.w, xv, (*acc)[4u * q + 3u]);
-}
-
-fn rows(wv: vec4<f32>, xv: f32, acc: ptr<function, array<f32, BM>>) {
-    rows4(0u, subgroupBroadcast(wv, 0u), xv, acc);
-    rows4(1u, subgroupBroadcast(wv, 1u), xv, acc);
-    if (BM > 8u) {
-        rows4(2u, subgroupBroadcast(wv, 2u), xv, acc);
-        rows4(3u, subgroupBroadcast(wv, 3u), xv, acc);
+// Epilogue for output channel m at output index o (row stride n): + bias, + residual,
+// activation; channels past Cout are skipped.
+fn store(m: u32, o: u32, n: u32, v0: f32) {
+    if (m >= P.cout) {
+        return;
     }
-    if (BM > 16u) {
-        rows4(4u, subgroupBroadcast(wv, 4u), xv, acc);
-        rows4(5u, subgroupBroadcast(wv, 5u), xv, acc);
-        rows4(6u, subgroupBroadcast(wv, 6u), xv, acc);
-        rows4(7u, subgroupBroadcast(wv, 7u), xv, acc);
+    var v = v0;
+    if (P.has_bias != 0u) {
+        v += Bias[m];
     }
+    let i = o + m * n;
+    if (P.has_res != 0u) {
+        v += Res[i];
+    }
+    Y[i] = activate(v, P.act, P.alpha);
 }
 
 // Tap j (0 or 1) of an axis with output parity `par`: (kernel index, input offset).
@@ -86,7 +82,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let hw = P.h * P.w;
     let dhw = P.d * hw;
     let x_base = img * P.cin * dhw;
-    let wl = m0 / 4u + sid % WL;
+    let wl = m0 / 4u + sid % BQ;
     let wrow = P.coutp / 4u;
 
     let live = pp < P.n_pix;
@@ -95,10 +91,11 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let my = t % P.h;
     let mz = t / P.h;
 
-    var acc: array<f32, BM>;
-    for (var i = 0u; i < BM; i++) {
-        acc[i] = 0.0;
-    }
+    // Channels m0 + 4q .. 4q+3 in acc{q}: straight-line code with vector registers (lavapipe
+    // keeps local arrays indexed in loops in memory).
+//!for q in 0..BQ
+    var acc{q} = vec4<f32>(0.0);
+//!end
 
     for (var tap = 0u; tap < taps; tap++) {
         let tz = axis_tap(pz, tap / (ny * nx));
@@ -116,8 +113,12 @@ fn main(@builtin(local_invocation_index) lid: u32,
         for (var ci = 0u; ci < P.cin; ci++) {
             let xv = select(0.0, X[xo], ok);
             xo += step;
-            rows(Wp[wk], xv, &acc);
+            let wv = Wp[wk];
             wk += wrow;
+            let xx = vec4<f32>(xv);
+//!for q in 0..BQ
+            acc{q} = fma(subgroupBroadcast(wv, {q}u), xx, acc{q});
+//!end
         }
     }
 
@@ -128,19 +129,10 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let o_vox = 8u * dhw;
     let vox = ((2u * mz + pz) * 2u * P.h + 2u * my + py) * 2u * P.w + 2u * mx + px;
     let y_base = img * P.cout * o_vox + vox;
-    for (var i = 0u; i < BM; i++) {
-        let m = m0 + i;
-        if (m >= P.cout) {
-            break;
-        }
-        var v = acc[i];
-        if (P.has_bias != 0u) {
-            v += Bias[m];
-        }
-        let o = y_base + m * o_vox;
-        if (P.has_res != 0u) {
-            v += Res[o];
-        }
-        Y[o] = activate(v, P.act, P.alpha);
-    }
+//!for q in 0..BQ
+    store(m0 + {q}u * 4u, y_base, o_vox, acc{q}.x);
+    store(m0 + {q}u * 4u + 1u, y_base, o_vox, acc{q}.y);
+    store(m0 + {q}u * 4u + 2u, y_base, o_vox, acc{q}.z);
+    store(m0 + {q}u * 4u + 3u, y_base, o_vox, acc{q}.w);
+//!end
 }

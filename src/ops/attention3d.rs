@@ -245,7 +245,7 @@ impl Op for WindowAttention3d {
             .u(g.masked as usize)
             .f(scale(g.hd));
         enc.dispatch(
-            &Kernel::new("attention3d.wgsl", "main"),
+            &Kernel::new("attention3d.wgsl", "main").define("HQ", g.hd.div_ceil(4) as i64),
             p.words(),
             &[qkv, io.inputs[2].buf, io.outputs[0].buf],
             grid(total as u64)?,

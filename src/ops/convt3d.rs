@@ -171,7 +171,7 @@ impl Op for ConvTranspose3d {
             let bm = sg_rows(g.cout);
             let tiles_n = n_pix.div_ceil(SG_NT);
             let k = Kernel::new("convt3d_sg.wgsl", "main")
-                .define("BM", bm as i64)
+                .define("BQ", bm as i64 / 4)
                 .define("NT", SG_NT as i64);
             (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
         } else {
@@ -181,8 +181,8 @@ impl Op for ConvTranspose3d {
             let k = Kernel::new("convt3d.wgsl", "main")
                 .define("TM", tm as i64)
                 .define("TN", tn as i64)
-                .define("RM", rm as i64)
-                .define("RN", rn as i64)
+                .define("RQ", rm as i64 / 4)
+                .define("CQ", rn as i64 / 4)
                 .define("CPT", cpt as i64);
             (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
         };
