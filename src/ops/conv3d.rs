@@ -398,9 +398,9 @@ pub(crate) fn dispatch_conv3d(
 
 /// Target f32 values of one im2col band (1 MiB: the band and its gemm stay in a core's L2).
 /// Overridable with `BICMP_CONV3D_BAND` (values) for tuning.
-const BAND_VALUES: usize = 1 << 18;
+pub(crate) const BAND_VALUES: usize = 1 << 18;
 /// Bands handed to rayon at once (their outputs are buffered, then copied into place).
-const BANDS_PER_WAVE: usize = 32;
+pub(crate) const BANDS_PER_WAVE: usize = 32;
 
 /// y[b, co, :] = sum over taps and channels (no epilogue), for every image.
 ///
@@ -450,18 +450,26 @@ fn conv3d_cpu_banded(g: &Geo3, x: &[f32], w: &[f32], y: &mut [f32], target: usiz
                     out
                 })
                 .collect();
-            for (&(r0, r1), out) in wave.iter().zip(outs) {
-                let cols = (r1 - r0) * g.ow;
-                for (co, row) in out.chunks_exact(cols).enumerate() {
-                    yb[co * p + r0 * g.ow..][..cols].copy_from_slice(row);
+            yb.par_chunks_mut(p).enumerate().for_each(|(co, yo)| {
+                for (&(r0, r1), out) in wave.iter().zip(&outs) {
+                    let cols = (r1 - r0) * g.ow;
+                    yo[r0 * g.ow..][..cols].copy_from_slice(&out[co * cols..][..cols]);
                 }
-            }
+            });
         }
     }
 }
 
 /// c[m, n] = a[m, k] * b[k, n] on the calling thread; row-major, `b` with row stride `b_rs`.
-fn gemm_serial(c: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32], b_rs: usize) {
+pub(crate) fn gemm_serial(
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    b_rs: usize,
+) {
     assert!(a.len() >= m * k && b.len() >= (k.max(1) - 1) * b_rs + n && c.len() >= m * n);
     if m == 0 || n == 0 || k == 0 {
         return;

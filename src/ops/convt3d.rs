@@ -6,15 +6,17 @@
 //! Inputs: `x [N,Cin,D,H,W]`, `w [Cin,Cout,3,3,3]` (PyTorch's ConvTranspose layout: Cin
 //! first), then `bias [Cout]` if `bias`, then `residual [N,Cout,2D,2H,2W]` if `residual`.
 //!
-//! CPU: the scatter form `y[o, 2z-1+a, 2y-1+b, 2x-1+c] += W[i,o,a,b,c] x[i,z,y,x]` (outputs
-//! outside [0, 2n) dropped): a gemm gives every (o, tap) contribution of a band of input depth
-//! slices, then a col2im adds them into the output. GPU: `shaders/convt3d.wgsl`, the gather
-//! form as 8 parity sub-convolutions (an independent formulation of the same sum).
+//! Both backends use the gather form of spec §3.1 as 8 parity sub-convolutions (an output
+//! voxel 2m + par takes 1, 2, 4 or 8 taps, each reading one input voxel): CPU as im2col bands
+//! + gemm per parity; GPU `shaders/convt3d_sg.wgsl` (subgroups) or `shaders/convt3d.wgsl`.
+//! The tests check the CPU path against the scatter form
+//! `y[o, 2z-1+a, 2y-1+b, 2x-1+c] += W[i,o,a,b,c] x[i,z,y,x]` (outputs outside [0, 2n) dropped)
+//! and against a naive f64 gather.
 
-use super::conv2d::{epilogue, gemm_into};
+use super::conv2d::epilogue;
 use super::conv3d::{
-    check_bias_res, input_count_msg, packed_cout, sg_rows, tile_config, use_subgroups, OpBench,
-    SG_NT,
+    check_bias_res, gemm_serial, input_count_msg, packed_cout, sg_rows, tile_config, use_subgroups,
+    OpBench, BANDS_PER_WAVE, BAND_VALUES, SG_NT,
 };
 use super::{want_rank, Act};
 use crate::error::Result;
@@ -230,58 +232,98 @@ impl Op for ConvTranspose3d {
     }
 }
 
-/// Most f32 values the per-band contribution matrix may hold (64 MiB).
-const COL_BUDGET: usize = 16 << 20;
-
-/// Scatter form, no epilogue.
-fn convt3d_cpu(g: &GeoT, x: &[f32], w: &[f32], y: &mut [f32]) {
-    let rows = g.cout * 27;
-    // A[(o, tap), i] = W[i, o, tap]: the weight transposed to [Cout*27, Cin].
-    let mut a = vec![0f32; rows * g.cin];
-    for i in 0..g.cin {
-        for r in 0..rows {
-            a[r * g.cin + i] = w[i * rows + r];
-        }
+/// Per axis, the taps of an output parity as (kernel index, input offset): an even output 2m
+/// takes tap 1 at input m; an odd output 2m+1 takes tap 0 at m+1 and tap 2 at m.
+fn axis_taps(par: usize) -> &'static [(usize, usize)] {
+    if par == 0 {
+        &[(1, 0)]
+    } else {
+        &[(0, 1), (2, 0)]
     }
+}
+
+/// Gather form as 8 parity sub-convolutions (like the GPU), no epilogue: for output parity
+/// (pz, py, px) and input position m, y[o, 2m + par] = sum over the parity's taps and ci of
+/// W[ci, o, tap] * x[ci, m + offset(tap)] (inputs past the end are 0). Each sub-convolution is
+/// an im2col over bands of input rows (mz, my) times the parity's weight matrix
+/// [Cout, taps * Cin] (bands in parallel, serial gemm each), and every output voxel is written
+/// by exactly one parity.
+fn convt3d_cpu(g: &GeoT, x: &[f32], w: &[f32], y: &mut [f32]) {
     let (hw, vin, vout) = (g.h * g.w, g.in_vox(), g.out_vox());
-    let slices = (COL_BUDGET / (rows * hw).max(1)).clamp(1, g.d.max(1));
-    let mut col = vec![0f32; rows * slices * hw];
-    let (od, oh, ow) = (2 * g.d, 2 * g.h, 2 * g.w);
-    for b in 0..g.n {
-        let xb = &x[b * g.cin * vin..(b + 1) * g.cin * vin];
-        let yb = &mut y[b * g.cout * vout..(b + 1) * g.cout * vout];
-        let mut z0 = 0;
-        while z0 < g.d {
-            let z1 = (z0 + slices).min(g.d);
-            let cols = (z1 - z0) * hw;
-            let col = &mut col[..rows * cols];
-            // col[(o, tap), j] = sum_i W[i, o, tap] x[i, z0 * hw + j]
-            gemm_into(col, cols, 0, rows, cols, g.cin, &a, &xb[z0 * hw..], vin);
-            yb.par_chunks_mut(vout).enumerate().for_each(|(o, yo)| {
-                for tap in 0..27 {
-                    let (ka, kb, kc) = (tap / 9, (tap / 3) % 3, tap % 3);
-                    let src = &col[(o * 27 + tap) * cols..(o * 27 + tap + 1) * cols];
-                    for z in z0..z1 {
-                        // Output index 2z - 1 + a must lie in [0, 2n).
-                        let Some(tz) = (2 * z + ka).checked_sub(1).filter(|&t| t < od) else {
-                            continue;
-                        };
-                        for yy in 0..g.h {
-                            let Some(ty) = (2 * yy + kb).checked_sub(1).filter(|&t| t < oh) else {
-                                continue;
-                            };
-                            let line = &src[((z - z0) * g.h + yy) * g.w..][..g.w];
-                            let dst = &mut yo[(tz * oh + ty) * ow..][..ow];
-                            for (xx, &v) in line.iter().enumerate() {
-                                if let Some(tx) = (2 * xx + kc).checked_sub(1).filter(|&t| t < ow) {
-                                    dst[tx] += v;
+    let (oh, ow) = (2 * g.h, 2 * g.w);
+    let rows_total = g.d * g.h;
+    for par in 0..8 {
+        let (pz, py, px) = (par / 4, (par / 2) % 2, par % 2);
+        // (kernel tap index, input offsets) of this parity.
+        let mut taps: Vec<(usize, [usize; 3])> = Vec::new();
+        for &(a, oz) in axis_taps(pz) {
+            for &(b, oy) in axis_taps(py) {
+                for &(c, ox) in axis_taps(px) {
+                    taps.push(((a * 3 + b) * 3 + c, [oz, oy, ox]));
+                }
+            }
+        }
+        let k = g.cin * taps.len();
+        // wp[o, (t, ci)] = W[ci, o, tap t].
+        let mut wp = vec![0f32; g.cout * k];
+        for o in 0..g.cout {
+            for (t, &(widx, _)) in taps.iter().enumerate() {
+                for ci in 0..g.cin {
+                    wp[o * k + t * g.cin + ci] = w[(ci * g.cout + o) * 27 + widx];
+                }
+            }
+        }
+        let rows = (BAND_VALUES / (k * g.w).max(1)).clamp(1, rows_total.max(1));
+        let bands: Vec<(usize, usize)> = (0..rows_total)
+            .step_by(rows)
+            .map(|r0| (r0, (r0 + rows).min(rows_total)))
+            .collect();
+        for b in 0..g.n {
+            let xb = &x[b * g.cin * vin..(b + 1) * g.cin * vin];
+            let yb = &mut y[b * g.cout * vout..(b + 1) * g.cout * vout];
+            for wave in bands.chunks(BANDS_PER_WAVE) {
+                let outs: Vec<Vec<f32>> = wave
+                    .par_iter()
+                    .map_init(Vec::new, |col: &mut Vec<f32>, &(r0, r1)| {
+                        let cols = (r1 - r0) * g.w;
+                        col.resize(k * cols, 0.0);
+                        for (t, &(_, [oz, oy, ox])) in taps.iter().enumerate() {
+                            for ci in 0..g.cin {
+                                let row = &mut col[(t * g.cin + ci) * cols..][..cols];
+                                for r in r0..r1 {
+                                    let (iz, iy) = (r / g.h + oz, r % g.h + oy);
+                                    let out = &mut row[(r - r0) * g.w..][..g.w];
+                                    if iz >= g.d || iy >= g.h {
+                                        out.fill(0.0);
+                                        continue;
+                                    }
+                                    let src = &xb[ci * vin + iz * hw + iy * g.w..][..g.w];
+                                    // Input x + ox, zero past the end.
+                                    out[..g.w - ox].copy_from_slice(&src[ox..]);
+                                    out[g.w - ox..].fill(0.0);
                                 }
                             }
                         }
+                        let mut out = vec![0f32; g.cout * cols];
+                        gemm_serial(&mut out, g.cout, cols, k, &wp, col, cols);
+                        out
+                    })
+                    .collect();
+                yb.par_chunks_mut(vout).enumerate().for_each(|(o, yo)| {
+                    for (&(r0, r1), out) in wave.iter().zip(&outs) {
+                        let cols = (r1 - r0) * g.w;
+                        let src = &out[o * cols..(o + 1) * cols];
+                        for r in r0..r1 {
+                            let (mz, my) = (r / g.h, r % g.h);
+                            let dst = &mut yo[((2 * mz + pz) * oh + 2 * my + py) * ow..][..ow];
+                            let line = &src[(r - r0) * g.w..][..g.w];
+                            for (mx, &v) in line.iter().enumerate() {
+                                dst[2 * mx + px] = v;
+                            }
+                        }
                     }
-                }
-            });
-            z0 = z1;
+                });
+            }
         }
     }
 }
@@ -316,6 +358,7 @@ pub fn bench_cases() -> Vec<OpBench> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::conv2d::gemm_into;
     use crate::ops::conv3d::tests::max_err;
     use crate::ops::harness::{check_op, Case};
 
@@ -361,6 +404,90 @@ mod tests {
             }
         }
         y
+    }
+
+    /// Most f32 values the per-band contribution matrix may hold (64 MiB).
+    const COL_BUDGET: usize = 16 << 20;
+
+    /// The scatter form of spec §3.1 with a gemm and a col2im, no epilogue: an f32 oracle
+    /// independent of the parity decomposition.
+    fn convt3d_scatter(g: &GeoT, x: &[f32], w: &[f32], y: &mut [f32]) {
+        let rows = g.cout * 27;
+        // A[(o, tap), i] = W[i, o, tap]: the weight transposed to [Cout*27, Cin].
+        let mut a = vec![0f32; rows * g.cin];
+        for i in 0..g.cin {
+            for r in 0..rows {
+                a[r * g.cin + i] = w[i * rows + r];
+            }
+        }
+        let (hw, vin, vout) = (g.h * g.w, g.in_vox(), g.out_vox());
+        let slices = (COL_BUDGET / (rows * hw).max(1)).clamp(1, g.d.max(1));
+        let mut col = vec![0f32; rows * slices * hw];
+        let (od, oh, ow) = (2 * g.d, 2 * g.h, 2 * g.w);
+        for b in 0..g.n {
+            let xb = &x[b * g.cin * vin..(b + 1) * g.cin * vin];
+            let yb = &mut y[b * g.cout * vout..(b + 1) * g.cout * vout];
+            let mut z0 = 0;
+            while z0 < g.d {
+                let z1 = (z0 + slices).min(g.d);
+                let cols = (z1 - z0) * hw;
+                let col = &mut col[..rows * cols];
+                // col[(o, tap), j] = sum_i W[i, o, tap] x[i, z0 * hw + j]
+                gemm_into(col, cols, 0, rows, cols, g.cin, &a, &xb[z0 * hw..], vin);
+                yb.par_chunks_mut(vout).enumerate().for_each(|(o, yo)| {
+                    for tap in 0..27 {
+                        let (ka, kb, kc) = (tap / 9, (tap / 3) % 3, tap % 3);
+                        let src = &col[(o * 27 + tap) * cols..(o * 27 + tap + 1) * cols];
+                        for z in z0..z1 {
+                            // Output index 2z - 1 + a must lie in [0, 2n).
+                            let Some(tz) = (2 * z + ka).checked_sub(1).filter(|&t| t < od) else {
+                                continue;
+                            };
+                            for yy in 0..g.h {
+                                let Some(ty) = (2 * yy + kb).checked_sub(1).filter(|&t| t < oh)
+                                else {
+                                    continue;
+                                };
+                                let line = &src[((z - z0) * g.h + yy) * g.w..][..g.w];
+                                let dst = &mut yo[(tz * oh + ty) * ow..][..ow];
+                                for (xx, &v) in line.iter().enumerate() {
+                                    if let Some(tx) =
+                                        (2 * xx + kc).checked_sub(1).filter(|&t| t < ow)
+                                    {
+                                        dst[tx] += v;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+                z0 = z1;
+            }
+        }
+    }
+
+    /// The parity-gather CPU path against the scatter form (both f32, different sums) on
+    /// shapes where bands split rows unevenly.
+    #[test]
+    fn cpu_gather_matches_scatter() {
+        let mut rng = crate::ops::Rng::new(9);
+        for &(n, cin, cout, d, h, w) in
+            &[(2, 5, 7, 3, 4, 5), (1, 16, 9, 4, 7, 3), (1, 3, 2, 1, 1, 1)]
+        {
+            let x = rng.tensor(&[n, cin, d, h, w], 1.0);
+            let wt = rng.tensor(&[cin, cout, 3, 3, 3], 1.0);
+            let g = GeoT::new(&x.shape, &wt.shape).unwrap();
+            let mut a = vec![0f32; n * g.cout * g.out_vox()];
+            let mut b = a.clone();
+            convt3d_cpu(&g, &x.data, &wt.data, &mut a);
+            convt3d_scatter(&g, &x.data, &wt.data, &mut b);
+            let d = crate::tensor::diff(&a, &b);
+            assert!(
+                d.max_abs <= 1e-5 * d.max_abs_ref.max(1.0),
+                "{:?}: {d}",
+                x.shape
+            );
+        }
     }
 
     #[test]
