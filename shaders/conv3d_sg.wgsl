@@ -1,15 +1,15 @@
 // Conv3d as a direct convolution with subgroup broadcasts (used where the adapter has
 // subgroups of at least 8 lanes; conv3d.wgsl is the portable kernel). Every invocation
-// computes BM output channels of one output voxel: y[co, p] = sum over k = (tap, ci) of
+// computes BM output channels of RN output voxels: y[co, p] = sum over k = (tap, ci) of
 // Wp[k, co] * X[ci, p shifted by the tap] (zero padding). No workgroup memory, no barriers.
 //
 // Per k, lane l of a subgroup loads one vec4 of packed weights (channels m0 + 4l .. 4l+3) and
-// its input value; the BM weights then reach every lane through subgroupBroadcast, so an
-// invocation issues 2 loads for BM multiply-adds. That is what lavapipe needs: it runs a
+// its RN input values; the BM weights then reach every lane through subgroupBroadcast, so an
+// invocation issues 1 + RN loads for BM * RN multiply-adds. That is what lavapipe needs: it runs a
 // subgroup as one 8-wide SIMD thread and executes loads lane by lane, so the load count, not
 // the FMA count, sets the speed (it also keeps local arrays indexed in loops in memory, hence
-// one voxel per invocation and accumulators as unrolled vec4 registers; BM = 32 is the sweet
-// spot). On GPUs the loads are coalesced and the broadcasts are shuffles.
+// accumulators as unrolled vec4 registers; 32 of them is the sweet spot: BM = 32, RN = 1 for
+// wide layers, BM = 16 x 2 voxels and 8 x 4 for the narrow ones). On GPUs the loads are coalesced and the broadcasts are shuffles.
 //
 // conv3d_pack.wgsl `pack_conv` (run first, into a scratch buffer) lays the weight
 // [Cout, Cin, taps] out as Wp[k = tap * Cin + ci][co], Cout padded with zeros to a multiple of
@@ -33,9 +33,11 @@ struct Params {
 @group(0) @binding(4) var<storage, read> Res: array<f32>;
 @group(0) @binding(5) var<storage, read_write> Y: array<f32>;
 
-// Output channels per invocation, BM = 4 * BQ (8, 16 or 32), and invocations per workgroup.
+// Output channels per invocation, BM = 4 * BQ (8, 16 or 32), output voxels per invocation
+// (BM * RN = 32 accumulators), invocations per workgroup.
 const BQ: u32 = 8u;
 const BM: u32 = 4u * BQ;
+const RN: u32 = 1u;
 const NT: u32 = 64u;
 
 // Epilogue for output channel m at output index o (row stride n): + bias, + residual,
@@ -66,7 +68,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
     }
     let img = wid.z;
     let m0 = (tile / P.tiles_n) * BM;
-    let pp = (tile % P.tiles_n) * NT + lid;
+    let p0 = (tile % P.tiles_n) * NT * RN + lid;
     let hw = P.h * P.w;
     let dhw = P.d * hw;
     let x_base = img * P.cin * dhw;
@@ -74,55 +76,64 @@ fn main(@builtin(local_invocation_index) lid: u32,
     let wl = m0 / 4u + sid % BQ;
     let wrow = P.coutp / 4u;
 
-    // The input corner of this invocation's output voxel's window.
-    let live = pp < P.n_pix;
-    let ox = pp % P.ow;
-    let t = pp / P.ow;
-    let oy = t % P.oh;
-    let oz = t / P.oh;
-    let cz = i32(oz * P.s) - i32(P.p);
-    let cy = i32(oy * P.s) - i32(P.p);
-    let cx = i32(ox * P.s) - i32(P.p);
+    // Output voxels pp{j} = p0 + j*NT and the input corner of their windows.
+//!for j in 0..RN
+    let pp{j} = p0 + {j}u * NT;
+    let live{j} = pp{j} < P.n_pix;
+    let cz{j} = i32((pp{j} / P.ow / P.oh) * P.s) - i32(P.p);
+    let cy{j} = i32(((pp{j} / P.ow) % P.oh) * P.s) - i32(P.p);
+    let cx{j} = i32((pp{j} % P.ow) * P.s) - i32(P.p);
+//!end
 
-    // Channels m0 + 4q .. 4q+3 in acc{q}: straight-line code with vector registers (lavapipe
-    // keeps local arrays indexed in loops in memory).
+    // Channels m0 + 4q .. 4q+3 of voxel j in acc{q}_{j}: straight-line code with vector
+    // registers (lavapipe keeps local arrays indexed in loops in memory).
 //!for q in 0..BQ
-    var acc{q} = vec4<f32>(0.0);
+//!for j in 0..RN
+    var acc{q}_{j} = vec4<f32>(0.0);
+//!end
 //!end
 
     let khw = P.kh * P.kw;
     for (var tap = 0u; tap < P.taps; tap++) {
-        let a = tap / khw;
-        let r = tap - a * khw;
-        let b = r / P.kw;
-        let iz = cz + i32(a);
-        let iy = cy + i32(b);
-        let ix = cx + i32(r - b * P.kw);
-        let ok = live && iz >= 0 && iz < i32(P.d) && iy >= 0 && iy < i32(P.h) && ix >= 0 && ix < i32(P.w);
+        let ta = i32(tap / khw);
+        let tr = tap % khw;
+        let tb = i32(tr / P.kw);
+        let tc = i32(tr % P.kw);
+//!for j in 0..RN
+        let iz{j} = cz{j} + ta;
+        let iy{j} = cy{j} + tb;
+        let ix{j} = cx{j} + tc;
+        let ok{j} = live{j} && iz{j} >= 0 && iz{j} < i32(P.d) && iy{j} >= 0 && iy{j} < i32(P.h) && ix{j} >= 0 && ix{j} < i32(P.w);
         // Taps outside the input read element 0 (in bounds) and use 0.
-        var xo = select(0u, x_base + u32(iz) * hw + u32(iy) * P.w + u32(ix), ok);
-        let step = select(0u, dhw, ok);
+        var xo{j} = select(0u, x_base + u32(iz{j}) * hw + u32(iy{j}) * P.w + u32(ix{j}), ok{j});
+        let step{j} = select(0u, dhw, ok{j});
+//!end
         var wk = tap * P.cin * wrow + wl;
         for (var ci = 0u; ci < P.cin; ci++) {
-            let xv = select(0.0, X[xo], ok);
-            xo += step;
+//!for j in 0..RN
+            let xx{j} = vec4<f32>(select(0.0, X[xo{j}], ok{j}));
+            xo{j} += step{j};
+//!end
             let wv = Wp[wk];
             wk += wrow;
-            let xx = vec4<f32>(xv);
 //!for q in 0..BQ
-            acc{q} = fma(subgroupBroadcast(wv, {q}u), xx, acc{q});
+            let bq{q} = subgroupBroadcast(wv, {q}u);
+//!for j in 0..RN
+            acc{q}_{j} = fma(bq{q}, xx{j}, acc{q}_{j});
+//!end
 //!end
         }
     }
 
-    if (!live) {
-        return;
-    }
-    let y_base = img * P.cout * P.n_pix + pp;
+//!for j in 0..RN
+    if (live{j}) {
+        let y_base = img * P.cout * P.n_pix + pp{j};
 //!for q in 0..BQ
-    store(m0 + {q}u * 4u, y_base, P.n_pix, acc{q}.x);
-    store(m0 + {q}u * 4u + 1u, y_base, P.n_pix, acc{q}.y);
-    store(m0 + {q}u * 4u + 2u, y_base, P.n_pix, acc{q}.z);
-    store(m0 + {q}u * 4u + 3u, y_base, P.n_pix, acc{q}.w);
+        store(m0 + {q}u * 4u, y_base, P.n_pix, acc{q}_{j}.x);
+        store(m0 + {q}u * 4u + 1u, y_base, P.n_pix, acc{q}_{j}.y);
+        store(m0 + {q}u * 4u + 2u, y_base, P.n_pix, acc{q}_{j}.z);
+        store(m0 + {q}u * 4u + 3u, y_base, P.n_pix, acc{q}_{j}.w);
+//!end
+    }
 //!end
 }

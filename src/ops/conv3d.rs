@@ -262,14 +262,19 @@ pub(crate) fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
     }
 }
 
-/// Output channels per invocation of the subgroup kernel (conv3d_sg.wgsl): one voxel per
-/// invocation, 64 invocations per workgroup.
-pub(crate) fn sg_rows(cout: usize) -> usize {
+/// (output channels, output voxels) per invocation of the subgroup kernels
+/// (conv3d_sg.wgsl, convt3d_sg.wgsl): 32 accumulators, 64 invocations per workgroup.
+pub(crate) fn sg_tile(cout: usize) -> (usize, usize) {
     match cout {
-        0..=8 => 8,
-        9..=16 => 16,
-        _ => 32,
+        0..=8 => (8, 4),
+        9..=16 => (16, 2),
+        _ => (32, 1),
     }
+}
+
+/// Output channels per invocation of the subgroup kernels.
+pub(crate) fn sg_rows(cout: usize) -> usize {
+    sg_tile(cout).0
 }
 pub(crate) const SG_NT: usize = 64;
 
@@ -324,10 +329,11 @@ pub(crate) fn dispatch_conv3d(
     let sg = use_subgroups(enc);
     let coutp = packed_cout(g.cout);
     let (kernel, tiles_n, tiles) = if sg {
-        let bm = sg_rows(g.cout);
-        let tiles_n = n_pix.div_ceil(SG_NT);
+        let (bm, rn) = sg_tile(g.cout);
+        let tiles_n = n_pix.div_ceil(SG_NT * rn);
         let k = Kernel::new("conv3d_sg.wgsl", "main")
             .define("BQ", bm as i64 / 4)
+            .define("RN", rn as i64)
             .define("NT", SG_NT as i64);
         (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
     } else {
