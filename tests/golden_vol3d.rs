@@ -55,6 +55,7 @@ fn folded(w: &str, bn: &str, cout_axis: usize) -> (Tensor, Tensor) {
 const S: &str = "stereo_matching_net";
 
 /// `convbn_3d` (Conv3d without bias + BN3d) with the BN folded, then the epilogue.
+#[allow(clippy::too_many_arguments)]
 fn convbn(
     g: &mut Graph,
     name: &str,

@@ -9,10 +9,19 @@
 //! The network uses 3x3x3 with stride 1 or 2 and padding 1 (`convbn_3d`), and 1x1x1 (`redir*`,
 //! `final1x1`); BatchNorm3d (eval) is folded into `w` and `bias` at model load.
 //!
-//! CPU: im2col over bands of output rows (od, oy) + `gemm` (1x1x1 stride 1 reads x directly):
-//! a band holds at most 16 Mi values, so the 2 GB im2col of a whole 1/4-scale volume is never
-//! built. GPU: `shaders/conv3d.wgsl`, an implicit GEMM with register blocking (conv2d.wgsl's
-//! structure, K ordered tap-outer so the gather needs no divisions).
+//! CPU: im2col over cache-sized bands of output rows (od, oy), bands in parallel, a serial
+//! `gemm` per band (1x1x1 stride 1 reads x directly), so the 2 GB im2col of a whole 1/4-scale
+//! volume is never built. GPU, K ordered tap-outer / channel-inner so the on-the-fly gather
+//! needs no divisions:
+//! - `shaders/conv3d_sg.wgsl` where the adapter has subgroups of >= 8 lanes (lavapipe, all
+//!   desktop GPUs): a direct convolution, 32 channels x 1 voxel per invocation (16 x 2, 8 x 4
+//!   for narrow layers), weights packed per run into a scratch buffer by
+//!   `shaders/conv3d_pack.wgsl` and shared across a subgroup with `subgroupBroadcast`;
+//! - else `shaders/conv3d.wgsl`: an implicit GEMM with conv2d.wgsl's register-blocked
+//!   workgroup-memory tiling (vec4 tiles).
+//!
+//! Both accumulate in the same order (bit-identical results). `BICMP_PORTABLE_KERNELS=1`
+//! forces the portable kernels.
 
 use super::conv2d::epilogue;
 use super::{want_rank, Act};

@@ -8,7 +8,7 @@
 //!
 //! Both backends use the gather form of spec §3.1 as 8 parity sub-convolutions (an output
 //! voxel 2m + par takes 1, 2, 4 or 8 taps, each reading one input voxel): CPU as im2col bands
-//! + gemm per parity; GPU `shaders/convt3d_sg.wgsl` (subgroups) or `shaders/convt3d.wgsl`.
+//! and a gemm per parity; GPU `shaders/convt3d_sg.wgsl` (subgroups) or `shaders/convt3d.wgsl`.
 //! The tests check the CPU path against the scatter form
 //! `y[o, 2z-1+a, 2y-1+b, 2x-1+c] += W[i,o,a,b,c] x[i,z,y,x]` (outputs outside [0, 2n) dropped)
 //! and against a naive f64 gather.
