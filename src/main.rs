@@ -46,11 +46,17 @@ enum Cmd {
     /// Metrics of predicted disparity PNGs against DSEC ground truth.
     Eval(bicmp::eval::cli::EvalArgs),
     Weights(bicmp::weights::cli::WeightsArgs),
+    /// Run the network on tensors from a safetensors file (compare with a PyTorch dump).
+    RunTensors(bicmp::cli::RunTensorsArgs),
+    /// The whole pipeline from files: frame warp, event representations, network, export.
+    Infer(bicmp::cli::InferArgs),
 }
 
 #[derive(Args)]
 struct BenchArgs {
-    /// What to benchmark: `ops` (the dominant convolutions), `ops2d` (the 2-D memory-bound ops).
+    /// What to benchmark: `model` (the whole forward pass, per stage), `ops` (the dominant
+    /// convolutions), `ops2d` (the 2-D memory-bound ops), `stereo` (gwc volumes, disparity
+    /// pyramids, lookups, convex upsampling, GRU gates).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -62,6 +68,15 @@ struct BenchArgs {
     /// Timed repetitions per case (the median is reported).
     #[arg(long, default_value_t = 5)]
     reps: usize,
+    /// `model`: input height.
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    /// `model`: input width.
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    /// `model`: weights file (default: the seeded weights; timings don't depend on values).
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
 }
 
 fn info() -> bicmp::Result<()> {
@@ -79,11 +94,6 @@ fn info() -> bicmp::Result<()> {
 }
 
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
-    let cases = match a.what.as_str() {
-        "ops" => bicmp::bench::op_cases(),
-        "ops2d" => bicmp::ops::bench2d::bench_cases(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use ops or ops2d)"),
-    };
     let mut backends = Vec::new();
     if a.backend == "gpu" || a.backend == "both" {
         backends.push(Backend::from_name("gpu")?);
@@ -91,6 +101,27 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
     if a.backend == "cpu" || a.backend == "both" {
         backends.push(Backend::Cpu);
     }
+    if a.what == "model" {
+        let w = match &a.weights {
+            Some(p) => bicmp::weights::Weights::load(p)?,
+            None => bicmp::weights::Weights::seeded(),
+        };
+        for b in &backends {
+            bicmp::bench::run_model(b, &w, a.height, a.width, a.reps)?.print();
+        }
+        return Ok(());
+    }
+    let cases = match a.what.as_str() {
+        "ops" => bicmp::bench::op_cases(),
+        "ops2d" => bicmp::ops::bench2d::bench_cases(),
+        "stereo" => bicmp::ops::gwc::bench_cases()
+            .into_iter()
+            .chain(bicmp::ops::lookup::bench_cases())
+            .chain(bicmp::ops::convex::bench_cases())
+            .chain(bicmp::ops::gru::bench_cases())
+            .collect(),
+        other => bicmp::bail!("unknown benchmark '{other}' (use model, ops, ops2d or stereo)"),
+    };
     for b in &backends {
         println!("backend: {}", b.describe());
         bicmp::bench::print_header();
@@ -116,6 +147,8 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::Bench(a) => bench(a),
         Cmd::Eval(args) => bicmp::eval::cli::run(&args),
         Cmd::Weights(a) => bicmp::weights::cli::run(a),
+        Cmd::RunTensors(a) => bicmp::cli::run_tensors(&a),
+        Cmd::Infer(a) => bicmp::cli::infer(&a),
     }
 }
 

@@ -34,6 +34,10 @@ shader_table!(
     "permute.wgsl",
     "resize.wgsl",
     "softmax.wgsl",
+    "gwc.wgsl",
+    "lookup.wgsl",
+    "convex_up.wgsl",
+    "gru.wgsl",
 );
 
 /// The source of a shader: embedded, or read from `$BICMP_SHADER_DIR/<name>` when that

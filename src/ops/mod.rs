@@ -6,9 +6,13 @@ pub mod bench2d;
 pub mod concat;
 pub mod conv2d;
 pub mod conv3d;
+pub mod convex;
 pub mod convt3d;
 pub mod elementwise;
+pub mod gru;
+pub mod gwc;
 pub mod harness;
+pub mod lookup;
 pub mod norm;
 pub mod permute;
 pub mod resize;
@@ -18,8 +22,12 @@ pub use attention3d::WindowAttention3d;
 pub use concat::{Concat, Slice};
 pub use conv2d::Conv2d;
 pub use conv3d::Conv3d;
+pub use convex::ConvexUp;
 pub use convt3d::ConvTranspose3d;
 pub use elementwise::{Affine, BinOp, Binary, Unary};
+pub use gru::{GruRh, GruUpdate};
+pub use gwc::Gwc;
+pub use lookup::{DispPyramid, Lookup};
 pub use norm::{fold_bn, BatchNorm, InstanceNorm};
 pub use permute::Permute;
 pub use resize::{AvgPool2, BilinearAC, Upsample2Nearest};
@@ -70,9 +78,16 @@ impl Act {
                 }
             }
             Act::Mish => {
+                // x * tanh(softplus(x)) with one exp: tanh(ln(1 + e)) = n / (n + 2),
+                // n = e (e + 2), e = exp(x); softplus(x) = x above the threshold 20, where
+                // tanh(x) rounds to 1 in f32.
+                if x > 20.0 {
+                    return x;
+                }
                 let xd = x as f64;
-                let sp = if x > 20.0 { xd } else { xd.exp().ln_1p() };
-                (xd * sp.tanh()) as f32
+                let e = xd.exp();
+                let n = e * (e + 2.0);
+                (xd * (n / (n + 2.0))) as f32
             }
             Act::Tanh => (x as f64).tanh() as f32,
             Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,

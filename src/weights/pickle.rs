@@ -162,12 +162,12 @@ pub enum Obj {
     /// Items in insertion order; duplicate keys are kept (the reader resolves them).
     Dict(Vec<(Value, Value)>),
     Set(Vec<Value>),
-    Global(Global),
-    Storage(StorageRef),
-    Tensor(TensorRef),
+    Global(Box<Global>),
+    Storage(Box<StorageRef>),
+    Tensor(Box<TensorRef>),
     /// The inert result of calling / instantiating a global that is not understood.
     Instance {
-        class: Global,
+        class: Box<Global>,
         offset: usize,
     },
     /// An allow-listed call whose arguments did not make sense; the reason is reported if
@@ -354,9 +354,23 @@ struct Vm<'a> {
     memo: HashMap<u64, Value>,
     objs: Vec<Obj>,
     protocol: u8,
+    /// Elements the VM may still copy: bounds the work and memory of pickles that reuse one
+    /// large memoized container many times (each reuse would otherwise copy it).
+    budget: std::cell::Cell<u64>,
 }
 
+/// Copying allowance per input byte (plus a constant): torch's pickles copy about 0.2
+/// elements per byte; a hostile one reusing a big memoized tuple hits the limit instead of
+/// growing quadratically.
+const COPY_BUDGET_PER_BYTE: u64 = 4;
+
 impl<'a> Vm<'a> {
+    fn charge(&self, n: usize) {
+        self.budget.set(self.budget.get().saturating_sub(n as u64));
+    }
+    fn exhausted(&self) -> bool {
+        self.budget.get() == 0
+    }
     fn take(&mut self, n: usize) -> Result<&'a [u8]> {
         let end = self
             .pos
@@ -470,18 +484,18 @@ impl<'a> Vm<'a> {
 
     fn global(&mut self, module: &str, name: &str, offset: usize) -> Value {
         let known = known_global(module, name);
-        self.push_obj(Obj::Global(Global {
+        self.push_obj(Obj::Global(Box::new(Global {
             module: Rc::from(module),
             name: Rc::from(name),
             offset,
             known,
-        }))
+        })))
     }
 
     fn as_global(&self, v: &Value) -> Option<Global> {
         match v {
             Value::Obj(i) => match self.objs.get(*i) {
-                Some(Obj::Global(g)) => Some(g.clone()),
+                Some(Obj::Global(g)) => Some((**g).clone()),
                 _ => None,
             },
             _ => None,
@@ -491,7 +505,10 @@ impl<'a> Vm<'a> {
     fn tuple_items(&self, v: &Value) -> Option<Vec<Value>> {
         match v {
             Value::Obj(i) => match self.objs.get(*i) {
-                Some(Obj::Tuple(x)) | Some(Obj::List(x)) => Some(x.clone()),
+                Some(Obj::Tuple(x)) | Some(Obj::List(x)) => {
+                    self.charge(x.len());
+                    Some(x.clone())
+                }
                 _ => None,
             },
             _ => None,
@@ -547,13 +564,13 @@ impl<'a> Vm<'a> {
             _ => bail!("storage size in a persistent id is not a non-negative integer"),
         };
         Ok(match dtype {
-            Ok(dtype) => self.push_obj(Obj::Storage(StorageRef {
+            Ok(dtype) => self.push_obj(Obj::Storage(Box::new(StorageRef {
                 dtype,
                 key,
                 numel,
                 location,
                 offset,
-            })),
+            }))),
             Err(reason) => self.push_obj(Obj::Invalid {
                 reason: format!("storage '{key}': {reason}"),
                 offset,
@@ -569,7 +586,7 @@ impl<'a> Vm<'a> {
     ) -> std::result::Result<Obj, String> {
         let storage = match args.first() {
             Some(Value::Obj(i)) => match self.objs.get(*i) {
-                Some(Obj::Storage(s)) => s.clone(),
+                Some(Obj::Storage(s)) => (**s).clone(),
                 Some(Obj::Invalid { reason, .. }) => return Err(reason.clone()),
                 _ => return Err("first argument is not a storage".into()),
             },
@@ -623,14 +640,14 @@ impl<'a> Vm<'a> {
         } else {
             storage
         };
-        Ok(Obj::Tensor(TensorRef {
+        Ok(Obj::Tensor(Box::new(TensorRef {
             storage,
             dtype,
             storage_offset,
             size,
             stride,
             offset,
-        }))
+        })))
     }
 
     /// REDUCE / NEWOBJ: never calls anything; understood globals build data, others an
@@ -678,7 +695,10 @@ impl<'a> Vm<'a> {
                             Value::Obj(i) => *i,
                             _ => usize::MAX,
                         }) {
-                            Some(Obj::Dict(d)) => items = d.clone(),
+                            Some(Obj::Dict(d)) => {
+                                self.charge(d.len());
+                                items = d.clone()
+                            }
                             _ => bail!("OrderedDict argument is not a list of pairs"),
                         },
                     }
@@ -718,7 +738,10 @@ impl<'a> Vm<'a> {
                 Some(items) => self.push_obj(Obj::Tuple(items)),
                 None => invalid(self, "argument is not a tuple".into()),
             },
-            _ => self.push_obj(Obj::Instance { class: g, offset }),
+            _ => self.push_obj(Obj::Instance {
+                class: Box::new(g),
+                offset,
+            }),
         };
         Ok(v)
     }
@@ -1070,6 +1093,9 @@ impl<'a> Vm<'a> {
 
 /// Run a pickle. Errors name the byte offset and opcode involved.
 pub fn parse(data: &[u8]) -> Result<Pickle> {
+    let budget = (data.len() as u64)
+        .saturating_mul(COPY_BUDGET_PER_BYTE)
+        .saturating_add(1 << 20);
     let mut vm = Vm {
         data,
         pos: 0,
@@ -1078,6 +1104,7 @@ pub fn parse(data: &[u8]) -> Result<Pickle> {
         memo: HashMap::new(),
         objs: Vec::new(),
         protocol: 0,
+        budget: std::cell::Cell::new(budget),
     };
     loop {
         let at = vm.pos;
@@ -1094,6 +1121,11 @@ pub fn parse(data: &[u8]) -> Result<Pickle> {
                     protocol: vm.protocol,
                 })
             }
+            Ok(None) if vm.exhausted() => bail!(
+                "pickle byte {at} ({}): the pickle copies far more data than its size explains \
+                 (a memoized container reused over and over): corrupt or hostile",
+                op_name(op)
+            ),
             Ok(None) => {}
             Err(e) => bail!("pickle byte {at} ({}): {e}", op_name(op)),
         }
@@ -1143,6 +1175,59 @@ mod tests {
                 assert_eq!(t[1], Value::Str(Rc::from("é")));
             }
             o => panic!("{o:?}"),
+        }
+    }
+
+    fn unhex(h: &str) -> Vec<u8> {
+        (0..h.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&h[i..i + 2], 16).unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn python_protocols_3_4_5() {
+        // pickle.dumps({'a': [1, -2, 3.5, True, None, 'é', b'xy', (1, 2), 2**70, -300000, {5, 6}],
+        //               'b': OrderedDict([('k', 1)])}, protocol=p) from CPython 3
+        let p3 = "80037d71002858010000006171015d7102284b014afeffffff47400c000000000000884e5802000000c3a971034302787971044b014b028671058a090000000000000000404a206cfbff636275696c74696e730a7365740a71065d7107284b054b066585710852710965580100000062710a63636f6c6c656374696f6e730a4f726465726564446963740a710b2952710c58010000006b710d4b0173752e";
+        let p4 = "80049573000000000000007d94288c0161945d94284b014afeffffff47400c000000000000884e8c02c3a99443027879944b014b0286948a090000000000000000404a206cfbff8f94284b054b0690658c0162948c0b636f6c6c656374696f6e73948c0b4f726465726564446963749493942952948c016b944b0173752e";
+        let p5 = p4.replacen("8004", "8005", 1);
+        for (proto, hex) in [(3u8, p3.to_string()), (4, p4.to_string()), (5, p5)] {
+            let pk = parse(&unhex(&hex)).unwrap();
+            assert_eq!(pk.protocol, proto);
+            let items = pk.dict_items(&pk.root).unwrap();
+            assert_eq!(items.len(), 2);
+            let Some(Obj::List(a)) = pk.obj(&items[0].1) else {
+                panic!("{proto}")
+            };
+            assert_eq!(a.len(), 11);
+            assert_eq!(
+                &a[..5],
+                &[
+                    Value::Int(1),
+                    Value::Int(-2),
+                    Value::Float(3.5),
+                    Value::Bool(true),
+                    Value::None
+                ]
+            );
+            assert_eq!(a[5], Value::Str(Rc::from("é")));
+            assert_eq!(a[6], Value::Bytes(Rc::from(&b"xy"[..])));
+            assert_eq!(
+                pk.obj(&a[7]),
+                Some(&Obj::Tuple(vec![Value::Int(1), Value::Int(2)]))
+            );
+            assert!(matches!(a[8], Value::BigInt(_)));
+            assert_eq!(a[9], Value::Int(-300000));
+            match pk.obj(&a[10]) {
+                Some(Obj::Set(s)) => assert_eq!(s, &vec![Value::Int(5), Value::Int(6)]),
+                Some(Obj::Instance { class, .. }) => assert_eq!(class.full_name(), "builtins.set"),
+                o => panic!("{o:?}"),
+            }
+            assert_eq!(
+                pk.obj(&items[1].1),
+                Some(&Obj::Dict(vec![(Value::Str(Rc::from("k")), Value::Int(1))]))
+            );
         }
     }
 
@@ -1200,18 +1285,34 @@ mod tests {
     }
 
     #[test]
+    fn reusing_a_big_memoized_tuple_hits_the_copy_budget() {
+        // t = (0,)*50000 memoized, then OrderedDict-style calls on it 100000 times: without a
+        // budget this copies 5e9 elements.
+        let mut p = vec![0x80, 2, b'('];
+        for _ in 0..50_000 {
+            p.extend([b'K', 0]);
+        }
+        p.extend([b't', b'q', 0]);
+        for _ in 0..100_000 {
+            p.extend(b"ctorch\nSize\nh\x00\x85R0");
+        }
+        p.push(b'N');
+        p.push(b'.');
+        let t = std::time::Instant::now();
+        let e = parse(&p).unwrap_err().to_string();
+        assert!(e.contains("copies far more data"), "{e}");
+        assert!(t.elapsed().as_secs() < 20);
+    }
+
+    #[test]
     fn self_referencing_structures_do_not_recurse() {
         // l = []; l.append(l) ; and a 100k-deep nested list
         let p = b"\x80\x02]q\x00h\x00a.";
         let pk = parse(p).unwrap();
         assert!(describe(&pk, &pk.root).starts_with("list"));
         let mut deep = vec![0x80, 2];
-        for _ in 0..100_000 {
-            deep.push(b']');
-        }
-        for _ in 0..99_999 {
-            deep.push(b'a');
-        }
+        deep.extend(std::iter::repeat_n(b']', 100_000));
+        deep.extend(std::iter::repeat_n(b'a', 99_999));
         deep.push(b'.');
         let pk = parse(&deep).unwrap();
         drop(pk);
