@@ -56,7 +56,8 @@ enum Cmd {
 struct BenchArgs {
     /// What to benchmark: `model` (the whole forward pass, per stage), `ops` (the dominant
     /// convolutions), `ops2d` (the 2-D memory-bound ops), `stereo` (gwc volumes, disparity
-    /// pyramids, lookups, convex upsampling, GRU gates).
+    /// pyramids, lookups, convex upsampling, GRU gates), `vol3d` (3-D convs, transposed convs
+    /// and the window attention of the 1/4-scale aggregation).
     #[arg(default_value = "ops")]
     what: String,
     /// gpu, cpu or both.
@@ -120,7 +121,14 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
             .chain(bicmp::ops::convex::bench_cases())
             .chain(bicmp::ops::gru::bench_cases())
             .collect(),
-        other => bicmp::bail!("unknown benchmark '{other}' (use model, ops, ops2d or stereo)"),
+        "vol3d" => bicmp::ops::conv3d::bench_cases()
+            .into_iter()
+            .chain(bicmp::ops::convt3d::bench_cases())
+            .chain(bicmp::ops::attention3d::bench_cases())
+            .collect(),
+        other => {
+            bicmp::bail!("unknown benchmark '{other}' (use model, ops, ops2d, stereo or vol3d)")
+        }
     };
     for b in &backends {
         println!("backend: {}", b.describe());

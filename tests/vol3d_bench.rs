@@ -1,18 +1,18 @@
 //! Benchmarks of the 3-D aggregation ops at their 480x640 shapes (ignored by default; timing
-//! is not a test). Run with
+//! is not a test; `bicmp bench vol3d` runs the same cases). Run with
 //! `cargo test --release --test vol3d_bench -- --ignored --nocapture [cpu|gpu]`
 //! (`BICMP_BENCH_REPS` sets the timed runs, default 3; `BICMP_BENCH_FILTER` a substring of the
 //! case names). Prints the device and load average, median wall-clock time per run, GFLOP/s
 //! (2 x MAC), and the process CPU seconds per run (lavapipe runs in-process too), which on
 //! this shared 2-core machine is steadier than wall time.
 
+use bicmp::bench::BenchCase;
 use bicmp::graph::{Backend, CompileOptions, Program};
-use bicmp::ops::conv3d::OpBench;
 use bicmp::ops::{attention3d, conv3d, convt3d};
 use std::sync::Arc;
 use std::time::Instant;
 
-fn cases() -> Vec<OpBench> {
+fn cases() -> Vec<BenchCase> {
     let mut v = conv3d::bench_cases();
     v.extend(convt3d::bench_cases());
     v.extend(attention3d::bench_cases());

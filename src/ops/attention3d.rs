@@ -19,7 +19,7 @@
 //! kernel into a scratch buffer) and let padded tokens take the bias, which equals the Linear
 //! of a zero token exactly.
 
-use super::conv3d::{conv3d_cpu, dispatch_conv3d, Geo3, OpBench};
+use super::conv3d::{conv3d_cpu, dispatch_conv3d, one_node_case, Geo3};
 use super::{want_rank, Act};
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
@@ -322,8 +322,8 @@ fn window_cpu(
 }
 
 /// Benchmark case: the hourglass bottleneck at 480x640 (window grid with pad_b = 2).
-pub fn bench_cases() -> Vec<OpBench> {
-    vec![OpBench::new(
+pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
+    vec![one_node_case(
         "attention3d 128ch 16 heads @8x30x40",
         WindowAttention3d::new(16, 4),
         vec![vec![1, 128, 8, 30, 40], vec![384, 128], vec![384]],

@@ -25,9 +25,10 @@
 
 use super::conv2d::epilogue;
 use super::{want_rank, Act};
+use crate::bench::BenchCase;
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
-use crate::graph::{gpu::Encoder, BufRef, GpuIo, Graph, Op, TensorId};
+use crate::graph::{gpu::Encoder, BufRef, GpuIo, Graph, Op};
 use crate::tensor::shape_str;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -560,43 +561,30 @@ fn im2col(g: &Geo3, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]) {
     }
 }
 
-/// A benchmark case: `build` makes a one-node graph at a network shape (input 0 a graph
-/// input, the other inputs constants) and the input's values. Same shape as `bench::BenchCase`.
-pub struct OpBench {
-    pub name: String,
-    #[allow(clippy::type_complexity)]
-    pub build: Box<dyn Fn() -> Result<(Graph, Vec<(TensorId, Tensor)>)> + Send + Sync>,
-}
-
-impl OpBench {
-    /// `op` applied to random inputs of `shapes` (values uniform in +-`scales[i]`).
-    pub fn new<O: Op + Clone + 'static>(
-        name: &str,
-        op: O,
-        shapes: Vec<Vec<usize>>,
-        scales: Vec<f32>,
-    ) -> OpBench {
-        let build = move || {
-            let mut rng = crate::ops::Rng::new(1);
-            let mut g = Graph::new();
-            let x = g.input("x", &shapes[0]);
-            let mut ids = vec![x];
-            for (k, (s, &a)) in shapes.iter().zip(&scales).enumerate().skip(1) {
-                ids.push(g.constant(&format!("in{k}"), rng.tensor(s, a)));
-            }
-            let y = g.op1("op", op.clone(), &ids)?;
-            g.mark_output(y);
-            Ok((g, vec![(x, rng.tensor(&shapes[0], scales[0]))]))
-        };
-        OpBench {
-            name: name.to_string(),
-            build: Box::new(build),
+/// A benchmark case (for `bicmp bench vol3d`): a one-node graph of `op` at a network shape,
+/// input 0 a graph input and the other inputs constants, values uniform in +-`scales[i]`.
+pub(crate) fn one_node_case<O: Op + Clone + 'static>(
+    name: &str,
+    op: O,
+    shapes: Vec<Vec<usize>>,
+    scales: Vec<f32>,
+) -> BenchCase {
+    BenchCase::new(name, move || {
+        let mut rng = crate::ops::Rng::new(1);
+        let mut g = Graph::new();
+        let x = g.input("x", &shapes[0]);
+        let mut ids = vec![x];
+        for (k, (s, &a)) in shapes.iter().zip(&scales).enumerate().skip(1) {
+            ids.push(g.constant(&format!("in{k}"), rng.tensor(s, a)));
         }
-    }
+        let y = g.op1("op", op.clone(), &ids)?;
+        g.mark_output(y);
+        Ok((g, vec![(x, rng.tensor(&shapes[0], scales[0]))]))
+    })
 }
 
 /// Benchmark cases: the 3-D convolutions of the 1/4-scale aggregation at 480x640.
-pub fn bench_cases() -> Vec<OpBench> {
+pub fn bench_cases() -> Vec<BenchCase> {
     let case = |name: &str, x: [usize; 5], w: [usize; 5], op: Conv3d| {
         let g = Geo3::new(&x, &w, op.stride, op.pad).expect("bench shapes are valid");
         let mut shapes = vec![x.to_vec(), w.to_vec()];
@@ -609,7 +597,7 @@ pub fn bench_cases() -> Vec<OpBench> {
             shapes.push(g.out_shape());
             scales.push(1.0);
         }
-        OpBench::new(name, op, shapes, scales)
+        one_node_case(name, op, shapes, scales)
     };
     let relu = |c: Conv3d| c.with_bias().act(Act::Relu);
     vec![

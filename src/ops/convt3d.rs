@@ -15,8 +15,8 @@
 
 use super::conv2d::epilogue;
 use super::conv3d::{
-    check_bias_res, gemm_serial, input_count_msg, packed_cout, sg_rows, tile_config, use_subgroups,
-    OpBench, BANDS_PER_WAVE, BAND_VALUES, SG_NT,
+    check_bias_res, gemm_serial, input_count_msg, one_node_case, packed_cout, sg_rows, tile_config,
+    use_subgroups, BANDS_PER_WAVE, BAND_VALUES, SG_NT,
 };
 use super::{want_rank, Act};
 use crate::error::Result;
@@ -329,10 +329,10 @@ fn convt3d_cpu(g: &GeoT, x: &[f32], w: &[f32], y: &mut [f32]) {
 }
 
 /// Benchmark cases: the hourglass upsamplers at 480x640 (with their residual + relu).
-pub fn bench_cases() -> Vec<OpBench> {
+pub fn bench_cases() -> Vec<crate::bench::BenchCase> {
     let op = ConvTranspose3d::new().with_residual().act(Act::Relu);
     vec![
-        OpBench::new(
+        one_node_case(
             "convt3d 128->64 @8x30x40 (hg conv5)",
             op.clone(),
             vec![
@@ -342,7 +342,7 @@ pub fn bench_cases() -> Vec<OpBench> {
             ],
             vec![1.0, 0.1, 1.0],
         ),
-        OpBench::new(
+        one_node_case(
             "convt3d 64->32 @16x60x80 (hg conv6)",
             op,
             vec![
