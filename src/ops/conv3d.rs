@@ -9,16 +9,26 @@
 //! The network uses 3x3x3 with stride 1 or 2 and padding 1 (`convbn_3d`), and 1x1x1 (`redir*`,
 //! `final1x1`); BatchNorm3d (eval) is folded into `w` and `bias` at model load.
 //!
-//! CPU: im2col over bands of output rows (od, oy) + `gemm` (1x1x1 stride 1 reads x directly):
-//! a band holds at most 16 Mi values, so the 2 GB im2col of a whole 1/4-scale volume is never
-//! built. GPU: `shaders/conv3d.wgsl`, an implicit GEMM with register blocking (conv2d.wgsl's
-//! structure, K ordered tap-outer so the gather needs no divisions).
+//! CPU: im2col over cache-sized bands of output rows (od, oy), bands in parallel, a serial
+//! `gemm` per band (1x1x1 stride 1 reads x directly), so the 2 GB im2col of a whole 1/4-scale
+//! volume is never built. GPU, K ordered tap-outer / channel-inner so the on-the-fly gather
+//! needs no divisions:
+//! - `shaders/conv3d_sg.wgsl` where the adapter has subgroups of >= 8 lanes (lavapipe, all
+//!   desktop GPUs): a direct convolution, 32 channels x 1 voxel per invocation (16 x 2, 8 x 4
+//!   for narrow layers), weights packed per run into a scratch buffer by
+//!   `shaders/conv3d_pack.wgsl` and shared across a subgroup with `subgroupBroadcast`;
+//! - else `shaders/conv3d.wgsl`: an implicit GEMM with conv2d.wgsl's register-blocked
+//!   workgroup-memory tiling (vec4 tiles).
+//!
+//! Both accumulate in the same order (bit-identical results). `BICMP_PORTABLE_KERNELS=1`
+//! forces the portable kernels.
 
 use super::conv2d::epilogue;
 use super::{want_rank, Act};
+use crate::bench::BenchCase;
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
-use crate::graph::{gpu::Encoder, BufRef, GpuIo, Graph, Op, TensorId};
+use crate::graph::{gpu::Encoder, BufRef, GpuIo, Graph, Op};
 use crate::tensor::shape_str;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -262,14 +272,19 @@ pub(crate) fn tile_config(cout: usize) -> (usize, usize, usize, usize, usize) {
     }
 }
 
-/// Output channels per invocation of the subgroup kernel (conv3d_sg.wgsl): one voxel per
-/// invocation, 64 invocations per workgroup.
-pub(crate) fn sg_rows(cout: usize) -> usize {
+/// (output channels, output voxels) per invocation of the subgroup kernels
+/// (conv3d_sg.wgsl, convt3d_sg.wgsl): 32 accumulators, 64 invocations per workgroup.
+pub(crate) fn sg_tile(cout: usize) -> (usize, usize) {
     match cout {
-        0..=8 => 8,
-        9..=16 => 16,
-        _ => 32,
+        0..=8 => (8, 4),
+        9..=16 => (16, 2),
+        _ => (32, 1),
     }
+}
+
+/// Output channels per invocation of the subgroup kernels.
+pub(crate) fn sg_rows(cout: usize) -> usize {
+    sg_tile(cout).0
 }
 pub(crate) const SG_NT: usize = 64;
 
@@ -324,10 +339,11 @@ pub(crate) fn dispatch_conv3d(
     let sg = use_subgroups(enc);
     let coutp = packed_cout(g.cout);
     let (kernel, tiles_n, tiles) = if sg {
-        let bm = sg_rows(g.cout);
-        let tiles_n = n_pix.div_ceil(SG_NT);
+        let (bm, rn) = sg_tile(g.cout);
+        let tiles_n = n_pix.div_ceil(SG_NT * rn);
         let k = Kernel::new("conv3d_sg.wgsl", "main")
-            .define("BM", bm as i64)
+            .define("BQ", bm as i64 / 4)
+            .define("RN", rn as i64)
             .define("NT", SG_NT as i64);
         (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
     } else {
@@ -341,8 +357,8 @@ pub(crate) fn dispatch_conv3d(
         let k = Kernel::new("conv3d.wgsl", "main")
             .define("TM", tm as i64)
             .define("TN", tn as i64)
-            .define("RM", rm as i64)
-            .define("RN", rn as i64)
+            .define("RQ", rm as i64 / 4)
+            .define("CQ", rn as i64 / 4)
             .define("CPT", cpt as i64);
         (k, tiles_n, g.cout.div_ceil(bm) * tiles_n)
     };
@@ -398,9 +414,9 @@ pub(crate) fn dispatch_conv3d(
 
 /// Target f32 values of one im2col band (1 MiB: the band and its gemm stay in a core's L2).
 /// Overridable with `BICMP_CONV3D_BAND` (values) for tuning.
-const BAND_VALUES: usize = 1 << 18;
+pub(crate) const BAND_VALUES: usize = 1 << 18;
 /// Bands handed to rayon at once (their outputs are buffered, then copied into place).
-const BANDS_PER_WAVE: usize = 32;
+pub(crate) const BANDS_PER_WAVE: usize = 32;
 
 /// y[b, co, :] = sum over taps and channels (no epilogue), for every image.
 ///
@@ -450,18 +466,26 @@ fn conv3d_cpu_banded(g: &Geo3, x: &[f32], w: &[f32], y: &mut [f32], target: usiz
                     out
                 })
                 .collect();
-            for (&(r0, r1), out) in wave.iter().zip(outs) {
-                let cols = (r1 - r0) * g.ow;
-                for (co, row) in out.chunks_exact(cols).enumerate() {
-                    yb[co * p + r0 * g.ow..][..cols].copy_from_slice(row);
+            yb.par_chunks_mut(p).enumerate().for_each(|(co, yo)| {
+                for (&(r0, r1), out) in wave.iter().zip(&outs) {
+                    let cols = (r1 - r0) * g.ow;
+                    yo[r0 * g.ow..][..cols].copy_from_slice(&out[co * cols..][..cols]);
                 }
-            }
+            });
         }
     }
 }
 
 /// c[m, n] = a[m, k] * b[k, n] on the calling thread; row-major, `b` with row stride `b_rs`.
-fn gemm_serial(c: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32], b_rs: usize) {
+pub(crate) fn gemm_serial(
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    b_rs: usize,
+) {
     assert!(a.len() >= m * k && b.len() >= (k.max(1) - 1) * b_rs + n && c.len() >= m * n);
     if m == 0 || n == 0 || k == 0 {
         return;
@@ -537,43 +561,30 @@ fn im2col(g: &Geo3, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]) {
     }
 }
 
-/// A benchmark case: `build` makes a one-node graph at a network shape (input 0 a graph
-/// input, the other inputs constants) and the input's values. Same shape as `bench::BenchCase`.
-pub struct OpBench {
-    pub name: String,
-    #[allow(clippy::type_complexity)]
-    pub build: Box<dyn Fn() -> Result<(Graph, Vec<(TensorId, Tensor)>)> + Send + Sync>,
-}
-
-impl OpBench {
-    /// `op` applied to random inputs of `shapes` (values uniform in +-`scales[i]`).
-    pub fn new<O: Op + Clone + 'static>(
-        name: &str,
-        op: O,
-        shapes: Vec<Vec<usize>>,
-        scales: Vec<f32>,
-    ) -> OpBench {
-        let build = move || {
-            let mut rng = crate::ops::Rng::new(1);
-            let mut g = Graph::new();
-            let x = g.input("x", &shapes[0]);
-            let mut ids = vec![x];
-            for (k, (s, &a)) in shapes.iter().zip(&scales).enumerate().skip(1) {
-                ids.push(g.constant(&format!("in{k}"), rng.tensor(s, a)));
-            }
-            let y = g.op1("op", op.clone(), &ids)?;
-            g.mark_output(y);
-            Ok((g, vec![(x, rng.tensor(&shapes[0], scales[0]))]))
-        };
-        OpBench {
-            name: name.to_string(),
-            build: Box::new(build),
+/// A benchmark case (for `bicmp bench vol3d`): a one-node graph of `op` at a network shape,
+/// input 0 a graph input and the other inputs constants, values uniform in +-`scales[i]`.
+pub(crate) fn one_node_case<O: Op + Clone + 'static>(
+    name: &str,
+    op: O,
+    shapes: Vec<Vec<usize>>,
+    scales: Vec<f32>,
+) -> BenchCase {
+    BenchCase::new(name, move || {
+        let mut rng = crate::ops::Rng::new(1);
+        let mut g = Graph::new();
+        let x = g.input("x", &shapes[0]);
+        let mut ids = vec![x];
+        for (k, (s, &a)) in shapes.iter().zip(&scales).enumerate().skip(1) {
+            ids.push(g.constant(&format!("in{k}"), rng.tensor(s, a)));
         }
-    }
+        let y = g.op1("op", op.clone(), &ids)?;
+        g.mark_output(y);
+        Ok((g, vec![(x, rng.tensor(&shapes[0], scales[0]))]))
+    })
 }
 
 /// Benchmark cases: the 3-D convolutions of the 1/4-scale aggregation at 480x640.
-pub fn bench_cases() -> Vec<OpBench> {
+pub fn bench_cases() -> Vec<BenchCase> {
     let case = |name: &str, x: [usize; 5], w: [usize; 5], op: Conv3d| {
         let g = Geo3::new(&x, &w, op.stride, op.pad).expect("bench shapes are valid");
         let mut shapes = vec![x.to_vec(), w.to_vec()];
@@ -586,7 +597,7 @@ pub fn bench_cases() -> Vec<OpBench> {
             shapes.push(g.out_shape());
             scales.push(1.0);
         }
-        OpBench::new(name, op, shapes, scales)
+        one_node_case(name, op, shapes, scales)
     };
     let relu = |c: Conv3d| c.with_bias().act(Act::Relu);
     vec![
