@@ -551,7 +551,7 @@ mod tests {
     fn gpu_portable_kernel_matches_cpu() {
         let op = WindowAttention3d::new(4, 4);
         let wa = (3.0f32 / 32.0).sqrt() * 2.0;
-        crate::ops::conv3d::with_portable_kernels(|| {
+        crate::gpu::with_portable_kernels(|| {
             check_op(
                 Case::new(op)
                     .input(&[2, 32, 4, 5, 9], 1.0)

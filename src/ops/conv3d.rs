@@ -288,27 +288,11 @@ pub(crate) fn sg_rows(cout: usize) -> usize {
 }
 pub(crate) const SG_NT: usize = 64;
 
-thread_local! {
-    static FORCE_PORTABLE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
+pub use crate::gpu::with_portable_kernels;
 
-/// Run `f` with the portable kernels forced (no subgroup kernels) for GPU programs compiled
-/// on this thread inside it: lets tests cover both kernels on one adapter.
-pub fn with_portable_kernels<R>(f: impl FnOnce() -> R) -> R {
-    FORCE_PORTABLE.with(|c| c.set(true));
-    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
-    FORCE_PORTABLE.with(|c| c.set(false));
-    r.unwrap_or_else(|e| std::panic::resume_unwind(e))
-}
-
-/// Whether to use the subgroup kernels: the adapter has subgroups of at least 8 lanes, they
-/// are not disabled (`BICMP_PORTABLE_KERNELS=1`) and not forced off for this thread.
+/// Whether to use the subgroup kernels ([`crate::gpu::Gpu::subgroup_kernels`]).
 pub(crate) fn use_subgroups(enc: &Encoder<'_>) -> bool {
-    let gpu = enc.gpu();
-    gpu.features.contains(wgpu::Features::SUBGROUP)
-        && gpu.info.subgroup_min_size >= 8
-        && !FORCE_PORTABLE.with(|c| c.get())
-        && std::env::var("BICMP_PORTABLE_KERNELS").map_or(true, |v| v != "1")
+    enc.gpu().subgroup_kernels()
 }
 
 /// Padded Cout of the packed weights for the subgroup kernel (a multiple of its tile rows).

@@ -560,7 +560,7 @@ mod tests {
             ),
             (vec![2, 12, 3, 3, 3], 70, ConvTranspose3d::new().with_bias()),
         ] {
-            crate::ops::conv3d::with_portable_kernels(|| check_op(case(&x, cout, op), TOL));
+            crate::gpu::with_portable_kernels(|| check_op(case(&x, cout, op), TOL));
         }
     }
 
