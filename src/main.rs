@@ -50,6 +50,8 @@ enum Cmd {
     RunTensors(bicmp::cli::RunTensorsArgs),
     /// The whole pipeline from files: frame warp, event representations, network, export.
     Infer(bicmp::cli::InferArgs),
+    /// Disparity for every sample of DSEC sequences, in the DSEC submission format.
+    Sequence(bicmp::eval::sequence_cli::SequenceArgs),
 }
 
 #[derive(Args)]
@@ -149,6 +151,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::Weights(a) => bicmp::weights::cli::run(a),
         Cmd::RunTensors(a) => bicmp::cli::run_tensors(&a),
         Cmd::Infer(a) => bicmp::cli::infer(&a),
+        Cmd::Sequence(a) => bicmp::eval::sequence_cli::run(&a),
     }
 }
 

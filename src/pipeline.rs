@@ -134,6 +134,9 @@ pub struct Session {
     weights: Weights,
     opts: ModelOptions,
     runner: Option<Runner>,
+    /// How many times a network was built and compiled, and the time that took.
+    builds: usize,
+    build_time: Duration,
     /// One-line notices (padding) for the caller to print.
     pub notices: Vec<String>,
 }
@@ -145,8 +148,16 @@ impl Session {
             weights,
             opts,
             runner: None,
+            builds: 0,
+            build_time: Duration::ZERO,
             notices: Vec::new(),
         }
+    }
+
+    /// How many times a network was built and its pipelines compiled (once per input size),
+    /// and the total time spent doing it.
+    pub fn builds(&self) -> (usize, Duration) {
+        (self.builds, self.build_time)
     }
 
     pub fn weights(&self) -> &Weights {
@@ -161,8 +172,11 @@ impl Session {
             .is_none_or(|r| r.model.height != hp || r.model.width != wp);
         if stale {
             self.runner = None;
+            let t = Instant::now();
             let model = Model::build(&self.weights, hp, wp, &self.opts)?;
             self.runner = Some(Runner::new(&self.backend, model)?);
+            self.builds += 1;
+            self.build_time += t.elapsed();
         }
         Ok(self.runner.as_mut().expect("runner built above"))
     }

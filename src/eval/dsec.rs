@@ -20,7 +20,9 @@
 //! (train/validation layout) the timestamps are `disparity/timestamps.txt` and the i-th timestamp
 //! gets the index of the i-th GT file in sorted `disparity/event/*.png` (how the official
 //! `DisparityDataset` pairs them); the counts must agree. The official train/validation loader
-//! also drops timestamps before the first event; that is left to the caller.
+//! also drops the timestamps before the time of the 5,000,000-th event (its
+//! `EventSlicer.min_time`, the stack's event count); that is left to the caller (see
+//! [`super::sequence_cli`] for what `bicmp sequence` does).
 //!
 //! **Frame matching** (spec §4.4): the frame of timestamp `T` is the position `k` with
 //! `images/timestamps.txt[k] == T` exactly (no nearest match; an error names the nearest frame
@@ -417,6 +419,16 @@ impl SequenceLayout {
     /// nor its warp cache.
     pub fn samples(&self) -> Result<Vec<SequenceSample>> {
         let (rows, source) = self.timestamps()?;
+        self.samples_for(&rows, &source)
+    }
+
+    /// [`Self::samples`] for a subset of the rows of [`Self::timestamps`] (`source` names the
+    /// file in errors): only these rows need a frame.
+    pub fn samples_for(
+        &self,
+        rows: &[TimestampRow],
+        source: &TimestampSource,
+    ) -> Result<Vec<SequenceSample>> {
         let frame_ts = read_timestamps_txt(&self.image_timestamps)?;
         // dict(zip(timestamps, files)) in the official loader: the last of equal keys wins.
         let mut by_time: HashMap<i64, usize> = HashMap::with_capacity(frame_ts.len());
@@ -424,7 +436,7 @@ impl SequenceLayout {
             by_time.insert(*t, k);
         }
         let mut samples = Vec::with_capacity(rows.len());
-        for row in &rows {
+        for row in rows {
             let k = match by_time.get(&row.timestamp_us) {
                 Some(&k) => k,
                 None => {
