@@ -12,7 +12,7 @@
 //! that never triggers on DSEC's 480x640; we do not reproduce it.
 
 use crate::error::{Context, Result};
-use crate::events::repr::{represent_with, Report, RepresentOptions};
+use crate::events::repr::{Report, RepresentOptions};
 use crate::graph::Backend;
 use crate::io::calib::Calibration;
 use crate::io::frames::{frame_tensor_bgr, load_frame, warp_frame};
@@ -218,7 +218,14 @@ impl Session {
 /// The left frame for the network, `[1,3,H,W]` BGR in [-1, 1]: a rectified frame-camera PNG
 /// warped into the left event camera (camRect0) with the calibration's rotation-only
 /// homography and OpenCV's nearest-neighbour semantics, or a frame already in that view.
-pub fn prepare_frame(frame: &Path, calib: &Calibration, warped: bool) -> Result<Tensor> {
+/// The warp and the tensor conversion run on `backend` (both paths are exact: the GPU
+/// evaluates OpenCV's float64 coordinates in soft-float, [`crate::io::warp_gpu`]).
+pub fn prepare_frame(
+    backend: &Backend,
+    frame: &Path,
+    calib: &Calibration,
+    warped: bool,
+) -> Result<Tensor> {
     let f = load_frame(frame)?;
     let k0 = calib.cam_rect0();
     let (w, h) = (k0.width as usize, k0.height as usize);
@@ -250,13 +257,22 @@ pub fn prepare_frame(frame: &Path, calib: &Calibration, warped: bool) -> Result<
         );
     }
     let hl = calib.h_left()?;
-    Ok(frame_tensor_bgr(&warp_frame(&f, &hl, w, h)))
+    match backend {
+        Backend::Cpu => Ok(frame_tensor_bgr(&warp_frame(&f, &hl, w, h))),
+        Backend::Gpu(g) => {
+            let (t, _) = crate::io::warp_gpu::warp_device(g, &f, &hl, w, h, false)
+                .map_err(|e| e.context(frame.display()))?;
+            t.read(g)
+        }
+    }
 }
 
 /// The two event representations at `t_us` (the file's time base: absolute for DSEC).
 /// A timestamp before the first event or more than a second after the last is an error
-/// (a window of nothing would silently give a meaningless disparity).
+/// (a window of nothing would silently give a meaningless disparity). The representations
+/// are computed on `backend` ([`crate::events::represent_on`]; exact on both).
 pub fn prepare_events(
+    backend: &Backend,
     events: &Path,
     rectify_map: Option<&Path>,
     t_us: i64,
@@ -284,7 +300,7 @@ pub fn prepare_events(
         width: w,
         ..Default::default()
     };
-    represent_with(reader.as_mut(), map.as_ref(), t_us, &opts)
+    crate::events::represent_on(backend, reader.as_mut(), map.as_ref(), t_us, &opts)
         .map_err(|e| e.context(events.display()))
 }
 
@@ -390,11 +406,11 @@ pub struct InferResult {
 pub fn infer(session: &mut Session, req: &InferRequest) -> Result<InferResult> {
     let mut t = Timings::default();
     let t0 = Instant::now();
-    let image = prepare_frame(req.frame, req.calib, req.frame_warped)?;
+    let image = prepare_frame(&session.backend, req.frame, req.calib, req.frame_warped)?;
     t.frame = t0.elapsed();
     let (h, w) = (image.shape[2], image.shape[3]);
     let (event_stack, event_voxel, report) =
-        prepare_events(req.events, req.rectify_map, req.t_us, h, w)?;
+        prepare_events(&session.backend, req.events, req.rectify_map, req.t_us, h, w)?;
     t.events_read = report.read_time;
     t.events_represent = report.represent_time;
     let t1 = Instant::now();

@@ -551,6 +551,7 @@ pub fn run(a: &SequenceArgs) -> Result<()> {
             pb.set_message(key.clone());
             let t_frame = Instant::now();
             let image = pipeline::prepare_frame(
+                &session.backend,
                 &j.frame,
                 &p.calib,
                 j.frame_source == FrameSource::WarpCache,
@@ -558,7 +559,7 @@ pub fn run(a: &SequenceArgs) -> Result<()> {
             tot.frame += t_frame.elapsed();
             let (h, w) = (image.shape[2], image.shape[3]);
             let (event_stack, event_voxel, report) =
-                pipeline::prepare_events(events, Some(map), j.timestamp_us, h, w)
+                pipeline::prepare_events(&session.backend, events, Some(map), j.timestamp_us, h, w)
                     .map_err(|e| e.context(format!("{}:{}", p.source.path().display(), j.line)))?;
             tot.events_read += report.read_time;
             tot.events_represent += report.represent_time;
