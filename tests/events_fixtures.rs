@@ -261,24 +261,9 @@ fn case1_map() -> dsec::RectifyMap {
     {
         return dsec::load_rectify_map(&p).unwrap();
     }
-    // Rebuild the formula map of reference/manifest.json (float64 -> float32) and prove it
-    // is the shipped one through its sha256.
-    let mut data = Vec::with_capacity(480 * 640 * 2);
-    for y in 0..480 {
-        for x in 0..640 {
-            let (xf, yf) = (x as f64, y as f64);
-            let pi = std::f64::consts::PI;
-            let xr = xf + 1.5 + 0.01 * (xf - 320.0) + 2.0 * (2.0 * pi * yf / 480.0).sin();
-            let yr = yf - 1.2 + 0.008 * (yf - 240.0) + 1.5 * (2.0 * pi * xf / 640.0).cos();
-            data.push(xr as f32);
-            data.push(yr as f32);
-        }
-    }
-    dsec::RectifyMap {
-        width: 640,
-        height: 480,
-        data,
-    }
+    // The formula map of reference/manifest.json, proven to be the shipped one through its
+    // sha256 (case1_rectify_map_formula_is_exact).
+    common::case1_map_formula()
 }
 
 fn expected_case1() -> serde_json::Value {

@@ -1,6 +1,6 @@
 //! The whole network against the official PyTorch code (case 2, 80x144, seeded weights):
 //! every stored stage tensor and all 12 predictions, on the CPU backend and on the GPU
-//! backend (lavapipe in CI). Case 3 (480x640): the final disparity on the CPU backend.
+//! backend (lavapipe in CI). Case 3 (480x640) is `golden_case3.rs`.
 //!
 //! Tolerances are `../shared/reference/README.md`'s, derived from the measured float32 vs
 //! float64 drift of the official code (intermediates rel_l2 <= 4.3e-6, final disparity
@@ -153,14 +153,4 @@ fn lean_graph_gives_the_same_disparity() {
     assert_eq!(da.data, db.data);
     let d = diff(&da.data, &r["output.disparity"].to_f32().data);
     assert!(d.rel_l2 <= 5e-6 && d.max_abs <= 5e-4, "{d}");
-}
-
-#[test]
-#[ignore]
-fn print_node_names() {
-    let w = Weights::seeded();
-    let m = Model::build(&w, 64, 64, &ModelOptions::default()).unwrap();
-    for n in &m.graph.nodes {
-        println!("{}", n.name);
-    }
 }

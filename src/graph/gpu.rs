@@ -222,13 +222,13 @@ impl GpuProgram {
         // update blocks' 6 iterations) is uploaded once.
         let mut constant_bytes = 0;
         let mut uploaded: std::collections::HashMap<(usize, String), BufRef> = std::collections::HashMap::new();
-        let mut input_buf: Vec<Vec<BufRef>> = Vec::with_capacity(g.nodes.len());
+        let mut input_buf: Vec<Vec<(BufRef, bool)>> = Vec::with_capacity(g.nodes.len());
         for n in &g.nodes {
             let mut bufs = Vec::with_capacity(n.inputs.len());
             for (k, &i) in n.inputs.iter().enumerate() {
                 let t = &g.tensors[i.idx()];
                 let TensorKind::Constant(c) = &t.kind else {
-                    bufs.push(tensor_buf[i.idx()].unwrap());
+                    bufs.push((tensor_buf[i.idx()].unwrap(), false));
                     continue;
                 };
                 let (key, data) = match n.op.gpu_constant_layout(k, c, &gpu) {
@@ -236,7 +236,7 @@ impl GpuProgram {
                     None => (String::new(), None),
                 };
                 if let Some(&b) = uploaded.get(&(i.idx(), key.clone())) {
-                    bufs.push(b);
+                    bufs.push((b, data.is_some()));
                     continue;
                 }
                 let values = data.as_deref().unwrap_or(&c.data);
@@ -258,7 +258,7 @@ impl GpuProgram {
                 if data.is_none() {
                     tensor_buf[i.idx()] = Some(b);
                 }
-                bufs.push(b);
+                bufs.push((b, data.is_some()));
             }
             input_buf.push(bufs);
         }
@@ -273,7 +273,11 @@ impl GpuProgram {
                     .inputs
                     .iter()
                     .zip(&input_buf[ni])
-                    .map(|(&i, &buf)| GpuTensor { buf, shape: g.shape(i).to_vec() })
+                    .map(|(&i, &(buf, relaid))| GpuTensor {
+                        buf,
+                        shape: g.shape(i).to_vec(),
+                        relaid,
+                    })
                     .collect(),
                 outputs: n
                     .outputs
@@ -281,6 +285,7 @@ impl GpuProgram {
                     .map(|&o| GpuTensor {
                         buf: tensor_buf[o.idx()].unwrap(),
                         shape: g.shape(o).to_vec(),
+                        relaid: false,
                     })
                     .collect(),
                 scratch: scratch_of[ni]

@@ -65,7 +65,10 @@ pub struct BufRef(pub(crate) usize);
 #[derive(Clone, Debug)]
 pub struct GpuTensor {
     pub buf: BufRef,
+    /// The graph shape (for a re-laid-out constant, the shape before re-layout).
     pub shape: Vec<usize>,
+    /// A constant in the layout the op asked for through [`Op::gpu_constant_layout`].
+    pub relaid: bool,
 }
 
 impl GpuTensor {

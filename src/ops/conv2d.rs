@@ -180,10 +180,39 @@ impl Op for Conv2d {
         );
     }
 
+    /// With subgroup kernels, constant weights are packed for conv2d_sg.wgsl:
+    /// `Wp[(tap * Cin + ci) * Coutp + co]`, Cout padded with zeros to a multiple of its tile.
+    fn gpu_constant_layout(
+        &self,
+        input: usize,
+        t: &Tensor,
+        gpu: &crate::gpu::Gpu,
+    ) -> Option<(String, Vec<f32>)> {
+        if input != 1 || t.shape.len() != 4 || !gpu.subgroup_kernels() {
+            return None;
+        }
+        let (cout, cin, kh, kw) = (t.shape[0], t.shape[1], t.shape[2], t.shape[3]);
+        let bm = sg_tile(cout).0;
+        let coutp = cout.div_ceil(bm) * bm;
+        let taps = kh * kw;
+        let mut p = vec![0f32; taps * cin * coutp];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for tap in 0..taps {
+                    p[(tap * cin + ci) * coutp + co] = t.data[(co * cin + ci) * taps + tap];
+                }
+            }
+        }
+        Some((format!("conv2d_sg/{bm}"), p))
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let g = self
             .geo(&io.inputs[0].shape, &io.inputs[1].shape)
             .map_err(crate::Error)?;
+        if io.inputs[1].relaid {
+            return self.gpu_subgroup(enc, io, &g);
+        }
         let (tm, tn, rm, rn, bk) = tile_config(g.cout);
         let (bm, bn) = (tm * rm, tn * rn);
         let n_pix = g.ho * g.wo;
@@ -573,8 +602,10 @@ mod tests {
         }
     }
 
+    /// The weights are a graph constant, as in the model: with subgroups the GPU runs
+    /// conv2d_sg.wgsl on weights packed at compile time, else (or forced) conv2d.wgsl.
     fn case(x: &[usize], w: &[usize], op: Conv2d) -> Case {
-        let mut c = Case::new(op.clone()).input(x, 1.0).input(w, 0.3);
+        let mut c = Case::new(op.clone()).input(x, 1.0).constant(w, 0.3);
         if op.bias {
             c = c.input(&[w[0]], 0.5);
         }

@@ -21,6 +21,9 @@ enum Gen {
 pub struct Case {
     op: Box<dyn Op>,
     inputs: Vec<(Vec<usize>, Gen)>,
+    /// Inputs that are graph constants (like the model's weights, which ops may re-lay out
+    /// for the GPU through `Op::gpu_constant_layout`) instead of graph inputs.
+    constants: Vec<usize>,
 }
 
 impl Case {
@@ -28,10 +31,17 @@ impl Case {
         Case {
             op: Box::new(op),
             inputs: Vec::new(),
+            constants: Vec::new(),
         }
     }
     /// An input of this shape, uniform in [-a, a).
     pub fn input(mut self, shape: &[usize], a: f32) -> Case {
+        self.inputs.push((shape.to_vec(), Gen::Uniform(a)));
+        self
+    }
+    /// A constant input (a weight) of this shape, uniform in [-a, a).
+    pub fn constant(mut self, shape: &[usize], a: f32) -> Case {
+        self.constants.push(self.inputs.len());
         self.inputs.push((shape.to_vec(), Gen::Uniform(a)));
         self
     }
@@ -99,6 +109,7 @@ pub fn check_op_seeded(case: Case, tol: f64, seed: u64) -> Vec<Diff> {
     let kind = case.op.kind();
     let mut g = Graph::new();
     let mut values: Vec<(TensorId, Tensor)> = Vec::new();
+    let mut consts: Vec<(TensorId, Tensor)> = Vec::new();
     for (k, (shape, gen)) in case.inputs.into_iter().enumerate() {
         let t = match gen {
             Gen::Uniform(a) => rng.tensor(&shape, a),
@@ -111,10 +122,24 @@ pub fn check_op_seeded(case: Case, tol: f64, seed: u64) -> Vec<Diff> {
                 }
             }
         };
+        if case.constants.contains(&k) {
+            consts.push((g.constant(&format!("in{k}"), t.clone()), t));
+            continue;
+        }
         let id = g.input(&format!("in{k}"), &shape);
         values.push((id, t));
     }
-    let ids: Vec<TensorId> = values.iter().map(|(i, _)| *i).collect();
+    // The op's inputs in their declared order (graph inputs and constants interleaved).
+    let (mut vi, mut ci) = (values.iter(), consts.iter());
+    let ids: Vec<TensorId> = (0..values.len() + consts.len())
+        .map(|k| {
+            if case.constants.contains(&k) {
+                ci.next().unwrap().0
+            } else {
+                vi.next().unwrap().0
+            }
+        })
+        .collect();
     let outs = g
         .op_boxed("op", case.op, &ids)
         .unwrap_or_else(|e| panic!("{e}"));
@@ -152,7 +177,11 @@ pub fn check_op_seeded(case: Case, tol: f64, seed: u64) -> Vec<Diff> {
         let got = gp.read(o).unwrap();
         let d = diff(&got.data, &want.data);
         let bound = tol * d.max_abs_ref.max(1e-30);
-        let inputs: Vec<String> = values.iter().map(|(_, t)| shape_str(&t.shape)).collect();
+        let inputs: Vec<String> = values
+            .iter()
+            .chain(&consts)
+            .map(|(_, t)| shape_str(&t.shape))
+            .collect();
         assert!(
             d.non_finite == 0 && d.max_abs <= bound,
             "{kind} {:?} inputs {}: GPU vs CPU {d} exceeds bound {bound:.3e} (tol {tol:e} x max|ref|)",

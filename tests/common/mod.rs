@@ -307,3 +307,24 @@ pub fn run(args: &[&str]) -> (i32, String, String) {
         String::from_utf8_lossy(&o.stderr).into_owned(),
     )
 }
+
+/// Case 1's rectify map from its formula (reference/manifest.json: float64, cast to float32);
+/// `events_fixtures::case1_rectify_map_formula_is_exact` proves it is the shipped map.
+pub fn case1_map_formula() -> bicmp::events::RectifyMap {
+    let mut data = Vec::with_capacity(480 * 640 * 2);
+    for y in 0..480 {
+        for x in 0..640 {
+            let (xf, yf) = (x as f64, y as f64);
+            let pi = std::f64::consts::PI;
+            let xr = xf + 1.5 + 0.01 * (xf - 320.0) + 2.0 * (2.0 * pi * yf / 480.0).sin();
+            let yr = yf - 1.2 + 0.008 * (yf - 240.0) + 1.5 * (2.0 * pi * xf / 640.0).cos();
+            data.push(xr as f32);
+            data.push(yr as f32);
+        }
+    }
+    bicmp::events::RectifyMap {
+        width: 640,
+        height: 480,
+        data,
+    }
+}
