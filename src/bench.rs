@@ -331,3 +331,66 @@ impl ModelBench {
         }
     }
 }
+
+/// The network's memory plan at `h x w` without running it (`bicmp bench model --plan-only`):
+/// the graph is built and planned for the adapter's limits, no buffer or pipeline is created.
+/// On the CPU backend (which frees every tensor after its last reader) the live peak of the
+/// tensors is its activation peak.
+pub fn plan_model(
+    backend: &Backend,
+    weights: &crate::weights::Weights,
+    h: usize,
+    w: usize,
+    top: usize,
+) -> Result<()> {
+    use crate::gpu::fmt_bytes;
+    use crate::graph::gpu::{plan_report, Owner};
+    use crate::model::{Model, ModelOptions};
+    let model = Model::build(weights, h, w, &ModelOptions::default())?;
+    let g = &model.graph;
+    println!(
+        "model {h}x{w} on {} (memory plan only, not run)",
+        backend.describe()
+    );
+    match backend {
+        Backend::Gpu(gpu) => {
+            let r = plan_report(&gpu.limits, g, true, &[])?;
+            println!(
+                "  activations: plan {} in {} buffers (largest {}), live peak {} (plan / live peak {:.2}x), {} values",
+                fmt_bytes(r.plan_bytes),
+                r.buffers.len(),
+                fmt_bytes(r.buffers.iter().copied().max().unwrap_or(0)),
+                fmt_bytes(r.live_peak_bytes),
+                r.plan_bytes as f64 / r.live_peak_bytes.max(1) as f64,
+                r.values
+            );
+            println!("  weights {}", fmt_bytes(g.constant_bytes()));
+            println!(
+                "  live at the peak (step {}, node '{}'): {} values, the {} largest:",
+                r.peak_step,
+                r.peak_node,
+                r.live_at_peak.len(),
+                top.min(r.live_at_peak.len())
+            );
+            for (name, b) in r.live_at_peak.iter().take(top) {
+                println!("    {:<48} {:>10}", name, fmt_bytes(*b));
+            }
+        }
+        Backend::Cpu => {
+            let lt = crate::graph::gpu::lifetimes(g, &[], u64::MAX)?;
+            let iv: Vec<_> = lt
+                .intervals
+                .iter()
+                .zip(&lt.owner)
+                .filter(|(_, o)| matches!(o, Owner::Tensor(_)))
+                .map(|(v, _)| *v)
+                .collect();
+            println!(
+                "  activations: live peak {} (tensors freed after their last reader), weights {}",
+                fmt_bytes(crate::graph::plan::live_peak(&iv)),
+                fmt_bytes(g.constant_bytes())
+            );
+        }
+    }
+    Ok(())
+}

@@ -80,6 +80,10 @@ struct BenchArgs {
     /// `model`: weights file (default: the seeded weights; timings don't depend on values).
     #[arg(long)]
     weights: Option<std::path::PathBuf>,
+    /// `model`: only build the graph and print its memory plan (plan total, live peak, the
+    /// largest tensors live at the peak) for the adapter's limits; nothing runs.
+    #[arg(long)]
+    plan_only: bool,
 }
 
 fn info() -> bicmp::Result<()> {
@@ -110,7 +114,11 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
             None => bicmp::weights::Weights::seeded(),
         };
         for b in &backends {
-            bicmp::bench::run_model(b, &w, a.height, a.width, a.reps)?.print();
+            if a.plan_only {
+                bicmp::bench::plan_model(b, &w, a.height, a.width, 16)?;
+            } else {
+                bicmp::bench::run_model(b, &w, a.height, a.width, a.reps)?.print();
+            }
         }
         return Ok(());
     }

@@ -149,60 +149,10 @@ impl GpuProgram {
         keep: &[TensorId],
     ) -> Result<GpuProgram> {
         let max_bind = gpu.limits.max_storage_buffer_binding_size;
-        // 1. Lifetimes: step 0 = inputs written, node i runs at step i + 1.
-        let last = super::cpu::last_uses(g, keep);
-        let end = g.nodes.len() + 1;
-        let mut iv: Vec<Interval> = Vec::new();
-        let mut owner: Vec<Owner> = Vec::new();
-        for (ti, t) in g.tensors.iter().enumerate() {
-            let first = match t.kind {
-                TensorKind::Constant(_) => continue,
-                TensorKind::Input => 0,
-                TensorKind::Value => t.producer.unwrap_or(0) + 1,
-            };
-            if t.bytes() > max_bind {
-                bail!(
-                    "tensor '{}' {} is {}, over this adapter's max storage binding size of {}",
-                    t.name,
-                    shape_str(&t.shape),
-                    fmt_bytes(t.bytes()),
-                    fmt_bytes(max_bind)
-                );
-            }
-            let l = if last[ti] == usize::MAX {
-                end
-            } else {
-                last[ti] + 1
-            };
-            iv.push(Interval {
-                bytes: t.bytes(),
-                first,
-                last: l.max(first),
-            });
-            owner.push(Owner::Tensor(ti));
-        }
-        let mut scratch_of: Vec<Vec<usize>> = vec![Vec::new(); g.nodes.len()];
-        for (ni, n) in g.nodes.iter().enumerate() {
-            let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| g.shape(i)).collect();
-            for (k, words) in n.op.scratch(&shapes).into_iter().enumerate() {
-                let bytes = words as u64 * 4;
-                if bytes > max_bind {
-                    bail!(
-                        "node '{}': scratch buffer {k} of {} is over the max storage binding size",
-                        n.name,
-                        fmt_bytes(bytes)
-                    );
-                }
-                scratch_of[ni].push(iv.len());
-                iv.push(Interval {
-                    bytes,
-                    first: ni + 1,
-                    last: ni + 1,
-                });
-                owner.push(Owner::Scratch);
-            }
-        }
-        let mp = plan::plan(&iv, reuse);
+        // 1. Lifetimes and the memory plan.
+        let lt = lifetimes(g, keep, max_bind)?;
+        let (iv, owner, scratch_of) = (&lt.intervals, &lt.owner, &lt.scratch_of);
+        let mp = plan::plan(iv, reuse);
         // 2. Buffers: slots, then constants, then the dummy.
         let mut buffers = Vec::new();
         let mut buffer_words = Vec::new();
@@ -221,7 +171,8 @@ impl GpuProgram {
         // re-lays it out, e.g. packed conv weights); a layout shared by several nodes (the
         // update blocks' 6 iterations) is uploaded once.
         let mut constant_bytes = 0;
-        let mut uploaded: std::collections::HashMap<(usize, String), BufRef> = std::collections::HashMap::new();
+        let mut uploaded: std::collections::HashMap<(usize, String), BufRef> =
+            std::collections::HashMap::new();
         let mut input_buf: Vec<Vec<(BufRef, bool)>> = Vec::with_capacity(g.nodes.len());
         for n in &g.nodes {
             let mut bufs = Vec::with_capacity(n.inputs.len());
@@ -364,7 +315,7 @@ impl GpuProgram {
         }
         let stats = GpuStats {
             activation_bytes: mp.total_bytes(),
-            live_peak_bytes: plan::live_peak(&iv),
+            live_peak_bytes: plan::live_peak(iv),
             constant_bytes,
             buffers: buffers.len(),
             dispatches: steps.len(),
@@ -613,7 +564,146 @@ impl GpuProgram {
     }
 }
 
-enum Owner {
+/// The memory plan of a graph for an adapter with `limits`, without creating any buffer or
+/// pipeline (`bicmp bench model --plan-only`).
+#[derive(Clone, Debug)]
+pub struct PlanReport {
+    /// Values planned (tensors and scratch buffers).
+    pub values: usize,
+    /// Bytes of all activation buffers of the plan.
+    pub plan_bytes: u64,
+    /// Lower bound: the largest sum of simultaneously live values.
+    pub live_peak_bytes: u64,
+    /// Size of every activation buffer.
+    pub buffers: Vec<u64>,
+    /// The step at which the live bytes peak (0 = inputs, node i = step i + 1) and the name
+    /// of the node that runs then.
+    pub peak_step: usize,
+    pub peak_node: String,
+    /// The values live at the peak step, largest first: (name, bytes).
+    pub live_at_peak: Vec<(String, u64)>,
+}
+
+pub fn plan_report(
+    limits: &wgpu::Limits,
+    g: &Graph,
+    reuse: bool,
+    keep: &[TensorId],
+) -> Result<PlanReport> {
+    let lt = lifetimes(g, keep, limits.max_storage_buffer_binding_size)?;
+    let iv = &lt.intervals;
+    let mp = plan::plan(iv, reuse);
+    let step = plan::peak_step(iv);
+    let mut live: Vec<(String, u64)> = iv
+        .iter()
+        .zip(&lt.owner)
+        .filter(|(v, _)| v.first <= step && step <= v.last)
+        .map(|(v, o)| (owner_name(g, *o), v.bytes))
+        .collect();
+    live.sort_by_key(|(_, b)| std::cmp::Reverse(*b));
+    Ok(PlanReport {
+        values: iv.len(),
+        plan_bytes: mp.total_bytes(),
+        live_peak_bytes: plan::live_peak(iv),
+        buffers: mp.slot_bytes.clone(),
+        peak_step: step,
+        peak_node: match step {
+            0 => "(inputs)".to_string(),
+            s => g
+                .nodes
+                .get(s - 1)
+                .map(|n| n.name.clone())
+                .unwrap_or_else(|| "(end)".into()),
+        },
+        live_at_peak: live,
+    })
+}
+
+fn owner_name(g: &Graph, o: Owner) -> String {
+    match o {
+        Owner::Tensor(t) => g.tensors[t].name.clone(),
+        Owner::Scratch { node, k } => format!("{} (scratch {k})", g.nodes[node].name),
+    }
+}
+
+/// What a memory-plan value is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Owner {
+    /// A graph tensor (index into `Graph::tensors`): an input or a node's output.
     Tensor(usize),
-    Scratch,
+    /// Scratch buffer `k` of node `node`, live only while that node runs.
+    Scratch { node: usize, k: usize },
+}
+
+/// The activation values of a graph (inputs, node outputs, scratch buffers; not constants)
+/// and their lifetimes. Step 0 writes the inputs, node `i` runs at step `i + 1`; graph outputs
+/// and kept tensors live to the end.
+pub struct Lifetimes {
+    pub intervals: Vec<Interval>,
+    pub owner: Vec<Owner>,
+    /// Per node: the interval indices of its scratch buffers.
+    pub scratch_of: Vec<Vec<usize>>,
+}
+
+/// The values of `g` and their lifetimes. A value over `max_bind` bytes (the adapter's max
+/// storage binding size) is refused with a message naming it, its size and the limit.
+pub fn lifetimes(g: &Graph, keep: &[TensorId], max_bind: u64) -> Result<Lifetimes> {
+    let last = super::cpu::last_uses(g, keep);
+    let end = g.nodes.len() + 1;
+    let mut iv: Vec<Interval> = Vec::new();
+    let mut owner: Vec<Owner> = Vec::new();
+    for (ti, t) in g.tensors.iter().enumerate() {
+        let first = match t.kind {
+            TensorKind::Constant(_) => continue,
+            TensorKind::Input => 0,
+            TensorKind::Value => t.producer.unwrap_or(0) + 1,
+        };
+        if t.bytes() > max_bind {
+            bail!(
+                "tensor '{}' {} is {}, over this adapter's max storage binding size of {}",
+                t.name,
+                shape_str(&t.shape),
+                fmt_bytes(t.bytes()),
+                fmt_bytes(max_bind)
+            );
+        }
+        let l = if last[ti] == usize::MAX {
+            end
+        } else {
+            last[ti] + 1
+        };
+        iv.push(Interval {
+            bytes: t.bytes(),
+            first,
+            last: l.max(first),
+        });
+        owner.push(Owner::Tensor(ti));
+    }
+    let mut scratch_of: Vec<Vec<usize>> = vec![Vec::new(); g.nodes.len()];
+    for (ni, n) in g.nodes.iter().enumerate() {
+        let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| g.shape(i)).collect();
+        for (k, words) in n.op.scratch(&shapes).into_iter().enumerate() {
+            let bytes = words as u64 * 4;
+            if bytes > max_bind {
+                bail!(
+                    "node '{}': scratch buffer {k} of {} is over this adapter's max storage binding size of {}",
+                    n.name,
+                    fmt_bytes(bytes),
+                    fmt_bytes(max_bind)
+                );
+            }
+            scratch_of[ni].push(iv.len());
+            iv.push(Interval {
+                bytes,
+                first: ni + 1,
+                last: ni + 1,
+            });
+            owner.push(Owner::Scratch { node: ni, k });
+        }
+    }
+    Ok(Lifetimes {
+        intervals: iv,
+        owner,
+        scratch_of,
+    })
 }

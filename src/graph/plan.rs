@@ -27,8 +27,8 @@ impl MemoryPlan {
     }
 }
 
-/// Largest sum of simultaneously live bytes: a lower bound for any plan.
-pub fn live_peak(iv: &[Interval]) -> u64 {
+/// Live bytes at every step (index = step).
+pub fn live_bytes(iv: &[Interval]) -> Vec<u64> {
     let steps = iv
         .iter()
         .map(|i| i.last.max(i.first) + 1)
@@ -37,14 +37,27 @@ pub fn live_peak(iv: &[Interval]) -> u64 {
     let mut delta = vec![0i128; steps + 1];
     for i in iv {
         delta[i.first] += i.bytes as i128;
-        delta[i.last + 1] -= i.bytes as i128;
+        delta[i.last.max(i.first) + 1] -= i.bytes as i128;
     }
-    let (mut cur, mut peak) = (0i128, 0i128);
-    for d in delta {
+    let mut cur = 0i128;
+    let mut out = Vec::with_capacity(steps);
+    for d in &delta[..steps] {
         cur += d;
-        peak = peak.max(cur);
+        out.push(cur as u64);
     }
-    peak as u64
+    out
+}
+
+/// Largest sum of simultaneously live bytes: a lower bound for any plan.
+pub fn live_peak(iv: &[Interval]) -> u64 {
+    live_bytes(iv).into_iter().max().unwrap_or(0)
+}
+
+/// The first step at which the live bytes reach [`live_peak`].
+pub fn peak_step(iv: &[Interval]) -> usize {
+    let live = live_bytes(iv);
+    let peak = live.iter().copied().max().unwrap_or(0);
+    live.iter().position(|&b| b == peak).unwrap_or(0)
 }
 
 /// Plan `iv`; with `reuse == false` every value gets its own slot.
