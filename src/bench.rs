@@ -333,7 +333,8 @@ impl ModelBench {
 }
 
 /// The network's memory plan at `h x w` without running it (`bicmp bench model --plan-only`):
-/// the graph is built and planned for the adapter's limits, no buffer or pipeline is created.
+/// the graph is built, its dispatches recorded (bindings only) and planned for the adapter's
+/// limits; no buffer or pipeline is created.
 /// On the CPU backend (which frees every tensor after its last reader) the live peak of the
 /// tensors is its activation peak.
 pub fn plan_model(
@@ -354,26 +355,49 @@ pub fn plan_model(
     );
     match backend {
         Backend::Gpu(gpu) => {
-            let r = plan_report(&gpu.limits, g, true, &[])?;
+            let r = plan_report(gpu, g, &CompileOptions::default())?;
             println!(
-                "  activations: plan {} in {} buffers (largest {}), live peak {} (plan / live peak {:.2}x), {} values",
+                "  activations: plan {} (live peak {}: plan / live peak {:.2}x), {} values",
                 fmt_bytes(r.plan_bytes),
-                r.buffers.len(),
-                fmt_bytes(r.buffers.iter().copied().max().unwrap_or(0)),
                 fmt_bytes(r.live_peak_bytes),
                 r.plan_bytes as f64 / r.live_peak_bytes.max(1) as f64,
-                r.values
+                r.values.len()
+            );
+            let sizes: Vec<String> = r.arenas.iter().map(|&b| fmt_bytes(b)).collect();
+            println!(
+                "  arenas: {} ({}), offsets aligned to {} B, cap {}",
+                r.arenas.len(),
+                sizes.join(", "),
+                r.limits.align,
+                fmt_bytes(r.limits.max_arena),
+            );
+            println!(
+                "  {} value pairs bound read-only and read-write by one dispatch kept in different arenas (WebGPU rule; without it the plan would be {})",
+                r.conflicts,
+                fmt_bytes(r.plan_without_conflicts_bytes)
             );
             println!("  weights {}", fmt_bytes(g.constant_bytes()));
-            println!(
-                "  live at the peak (step {}, node '{}'): {} values, the {} largest:",
-                r.peak_step,
-                r.peak_node,
-                r.live_at_peak.len(),
-                top.min(r.live_at_peak.len())
-            );
-            for (name, b) in r.live_at_peak.iter().take(top) {
-                println!("    {:<48} {:>10}", name, fmt_bytes(*b));
+            // The largest values live at the peak of each block of the network.
+            let live = r.live_by_step();
+            let mut blocks: Vec<(&str, usize)> = Vec::new(); // (block, step of its peak)
+            for (i, n) in g.nodes.iter().enumerate() {
+                let (st, step) = (crate::model::stage_of(&n.name), i + 1);
+                match blocks.iter_mut().find(|(s, _)| *s == st) {
+                    Some(e) if live[step] > live[e.1] => e.1 = step,
+                    Some(_) => {}
+                    None => blocks.push((st, step)),
+                }
+            }
+            println!("  live peak per block (node running then; the {top} largest values live):");
+            for (st, step) in blocks {
+                println!(
+                    "    {st}: {} at node '{}'",
+                    fmt_bytes(live[step]),
+                    g.nodes[step - 1].name
+                );
+                for (name, b) in r.live_at(step).into_iter().take(top) {
+                    println!("      {:<64} {:>10}", name, fmt_bytes(b));
+                }
             }
         }
         Backend::Cpu => {

@@ -115,7 +115,7 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
         };
         for b in &backends {
             if a.plan_only {
-                bicmp::bench::plan_model(b, &w, a.height, a.width, 16)?;
+                bicmp::bench::plan_model(b, &w, a.height, a.width, 4)?;
             } else {
                 bicmp::bench::run_model(b, &w, a.height, a.width, a.reps)?.print();
             }

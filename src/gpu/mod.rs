@@ -69,6 +69,8 @@ pub struct Gpu {
     /// Why this adapter was chosen (for `bicmp info`).
     pub choice: String,
     pipelines: Mutex<HashMap<PipelineKey, wgpu::ComputePipeline>>,
+    /// Storage bindings of each kernel with their access (see [`Gpu::storage_access`]).
+    access: Mutex<HashMap<PipelineKey, Arc<[(u32, bool)]>>>,
     errors: Arc<Mutex<Vec<String>>>,
 }
 
@@ -186,6 +188,7 @@ impl Gpu {
             features,
             choice,
             pipelines: Mutex::default(),
+            access: Mutex::default(),
             errors,
         })
     }
@@ -233,6 +236,26 @@ impl Gpu {
         Ok(())
     }
 
+    /// The storage buffers (bind group 0) a kernel uses, as `(binding, read_only)` sorted by
+    /// binding. WebGPU forbids binding one buffer both read-only and read-write in a dispatch,
+    /// so the memory plan keeps such values in different buffers. Cached like pipelines.
+    pub fn storage_access(&self, k: &Kernel) -> Result<Arc<[(u32, bool)]>> {
+        let key = PipelineKey {
+            shader: k.shader,
+            entry: k.entry,
+            defines: k.defines.clone(),
+        };
+        if let Some(a) = self.access.lock().unwrap().get(&key) {
+            return Ok(a.clone());
+        }
+        let (module, info, _) = shaders::validate(k.shader, &k.defines)?;
+        let a: Arc<[(u32, bool)]> = shaders::entry_storage_access(&module, &info, k.entry)
+            .map_err(|e| e.context(format!("shaders/{}", k.shader)))?
+            .into();
+        self.access.lock().unwrap().insert(key, a.clone());
+        Ok(a)
+    }
+
     /// The compute pipeline for a kernel, compiled once and cached.
     pub fn pipeline(&self, k: &Kernel) -> Result<wgpu::ComputePipeline> {
         let key = PipelineKey {
@@ -244,6 +267,9 @@ impl Gpu {
             return Ok(p.clone());
         }
         let (module, info, pp) = shaders::validate(k.shader, &k.defines)?;
+        if let Ok(a) = shaders::entry_storage_access(&module, &info, k.entry) {
+            self.access.lock().unwrap().insert(key.clone(), a.into());
+        }
         shaders::check_portable(k.shader, k.entry, &module, &info)?;
         let (inv, bytes) = shaders::entry_resources(&module, &info, k.entry)?;
         if inv > self.limits.max_compute_invocations_per_workgroup

@@ -339,6 +339,29 @@ pub fn entry_resources(
     Ok((inv, bytes))
 }
 
+/// The storage buffers of bind group 0 that an entry point uses, as `(binding, read_only)`,
+/// sorted by binding: the access mode its automatic bind group layout declares for each.
+pub fn entry_storage_access(
+    module: &naga::Module,
+    info: &naga::valid::ModuleInfo,
+    entry: &str,
+) -> Result<Vec<(u32, bool)>> {
+    let Some(idx) = module.entry_points.iter().position(|e| e.name == entry) else {
+        bail!("shader has no entry point '{entry}'");
+    };
+    let fi = info.get_entry_point(idx);
+    let mut out = Vec::new();
+    for (h, g) in module.global_variables.iter() {
+        if let (naga::AddressSpace::Storage { access }, Some(b)) = (g.space, &g.binding) {
+            if b.group == 0 && !fi[h].is_empty() {
+                out.push((b.binding, !access.contains(naga::StorageAccess::STORE)));
+            }
+        }
+    }
+    out.sort_unstable();
+    Ok(out)
+}
+
 /// Check an entry point against the portable limits.
 pub fn check_portable(
     name: &str,

@@ -2,13 +2,23 @@
 //! (pipeline, prepared bind group, workgroup counts) over buffers from the memory plan; a run
 //! encodes them all into one compute pass and one submission, with no readback in between.
 //! Debug runs submit node by node so any intermediate can be read back.
+//!
+//! Memory: every activation value (graph inputs, node outputs, scratch buffers) is a range
+//! `(arena, offset, size)` of one of a few large "arena" buffers, placed by the memory plan
+//! ([`plan`]) so that values live at the same time never overlap; kernels see their range as a
+//! binding starting at 0 (sizes come from their parameters, never from `arrayLength`). Inputs
+//! and outputs live in the arenas like every other value: `set_input`, `set_input_buffer` and
+//! `read` use their offsets. An input's range is reused once its last reader has run, so inputs
+//! must be set before every run. Constants keep one buffer each. With `reuse == false` (the op
+//! tests) every value gets its own buffer, followed by guard words when `guard` is set.
 
-use super::plan::{self, Interval};
-use super::{BufRef, GpuIo, GpuTensor, Graph, TensorId, TensorKind};
+use super::plan::{self, Interval, MemoryPlan, PlanLimits};
+use super::{BufRef, CompileOptions, GpuIo, GpuTensor, Graph, TensorId, TensorKind};
 use crate::error::Result;
 use crate::gpu::{fmt_bytes, Gpu, Kernel};
 use crate::tensor::shape_str;
 use crate::{bail, err};
+use std::num::NonZeroU64;
 use std::sync::Arc;
 
 /// Words of uniform parameters each dispatch may use (one 256-byte slot).
@@ -22,10 +32,13 @@ pub const SENTINEL: u32 = 0x7fc0_dead;
 
 struct PendingStep {
     node: usize,
-    pipeline: wgpu::ComputePipeline,
+    /// `None` when only planning ([`plan_report`]).
+    pipeline: Option<wgpu::ComputePipeline>,
     label: &'static str,
     params: Vec<u32>,
     bindings: Vec<BufRef>,
+    /// The kernel's storage bindings as `(binding, read_only)`.
+    access: Arc<[(u32, bool)]>,
     workgroups: [u32; 3],
 }
 
@@ -43,6 +56,8 @@ pub struct Encoder<'a> {
     node_name: &'a str,
     dummy: BufRef,
     steps: &'a mut Vec<PendingStep>,
+    /// Create the pipelines (false: only record bindings, for planning).
+    pipelines: bool,
 }
 
 impl<'a> Encoder<'a> {
@@ -94,16 +109,19 @@ impl<'a> Encoder<'a> {
         if workgroups.contains(&0) {
             return Ok(());
         }
-        let pipeline = self
-            .gpu
-            .pipeline(k)
-            .map_err(|e| e.context(format!("node '{}'", self.node_name)))?;
+        let ctx = |e: crate::Error| e.context(format!("node '{}'", self.node_name));
+        let pipeline = match self.pipelines {
+            true => Some(self.gpu.pipeline(k).map_err(ctx)?),
+            false => None,
+        };
+        let access = self.gpu.storage_access(k).map_err(ctx)?;
         self.steps.push(PendingStep {
             node: self.node,
             pipeline,
             label: k.entry,
             params: params.to_vec(),
             bindings: bindings.to_vec(),
+            access,
             workgroups,
         });
         Ok(())
@@ -113,12 +131,25 @@ impl<'a> Encoder<'a> {
 /// Memory and schedule statistics of a compiled program.
 #[derive(Clone, Debug, Default)]
 pub struct GpuStats {
+    /// Bytes of the activation buffers (the memory plan's total, guard words not counted).
     pub activation_bytes: u64,
+    /// Lower bound: the largest sum of simultaneously live values.
     pub live_peak_bytes: u64,
     pub constant_bytes: u64,
+    /// Activation buffers (arenas; one per value without reuse).
+    pub arenas: usize,
+    /// All buffers: arenas, constants and the dummy.
     pub buffers: usize,
     pub dispatches: usize,
     pub pipelines: usize,
+}
+
+/// A value's range of a buffer. `size == None`: the whole buffer (constants, the dummy).
+#[derive(Clone, Copy, Debug)]
+struct View {
+    buffer: usize,
+    offset: u64,
+    size: Option<NonZeroU64>,
 }
 
 pub struct GpuProgram {
@@ -126,140 +157,304 @@ pub struct GpuProgram {
     buffers: Vec<wgpu::Buffer>,
     /// Data words of each buffer (guard words, if any, follow).
     buffer_words: Vec<usize>,
+    /// What each `BufRef` designates.
+    views: Vec<View>,
     tensor_buf: Vec<Option<BufRef>>,
     tensor_numel: Vec<usize>,
     tensor_names: Vec<String>,
     node_names: Vec<String>,
     steps: Vec<Step>,
     guard: bool,
-    /// Buffers [0, n_slots) are memory-plan slots; constants and the dummy follow.
-    n_slots: usize,
+    /// Buffers [0, n_arenas) hold the activations; constants and the dummy follow.
+    n_arenas: usize,
     pub stats: GpuStats,
 }
 
-impl GpuProgram {
-    /// Compile `g`. With `reuse == false` every value gets its own buffer; with `guard`, every
-    /// buffer is followed by guard words (checked by [`GpuProgram::check_guards`]). Tensors in
-    /// `keep` stay readable after a run, like the graph outputs.
-    pub fn compile(
-        gpu: Arc<Gpu>,
-        g: &Graph,
-        reuse: bool,
-        guard: bool,
-        keep: &[TensorId],
-    ) -> Result<GpuProgram> {
-        let max_bind = gpu.limits.max_storage_buffer_binding_size;
-        // 1. Lifetimes and the memory plan.
-        let lt = lifetimes(g, keep, max_bind)?;
-        let (iv, owner, scratch_of) = (&lt.intervals, &lt.owner, &lt.scratch_of);
-        let mp = plan::plan(iv, reuse);
-        // 2. Buffers: slots, then constants, then the dummy.
-        let mut buffers = Vec::new();
-        let mut buffer_words = Vec::new();
-        let extra = if guard { GUARD_WORDS as u64 * 4 } else { 0 };
-        for (s, &b) in mp.slot_bytes.iter().enumerate() {
-            buffers.push(gpu.storage_buffer(&format!("slot{s}"), b + extra)?);
-            buffer_words.push((b / 4) as usize);
+/// The dispatches of a graph, recorded with `BufRef(k)` = value `k` of its [`Lifetimes`],
+/// then the constants, then the dummy.
+struct Recorded {
+    pending: Vec<PendingStep>,
+    /// Uploaded constants (empty when only planning) and their words.
+    constants: Vec<(wgpu::Buffer, usize)>,
+    constant_bytes: u64,
+    tensor_buf: Vec<Option<BufRef>>,
+}
+
+/// Record every node's dispatches. With `build`, constants are uploaded and pipelines created;
+/// without, only the bindings and their access modes are recorded (for planning).
+fn record(gpu: &Arc<Gpu>, g: &Graph, lt: &Lifetimes, build: bool) -> Result<Recorded> {
+    let max_bind = gpu.limits.max_storage_buffer_binding_size;
+    let nv = lt.intervals.len();
+    let mut tensor_buf: Vec<Option<BufRef>> = vec![None; g.tensors.len()];
+    for (k, o) in lt.owner.iter().enumerate() {
+        if let Owner::Tensor(ti) = o {
+            tensor_buf[*ti] = Some(BufRef(k));
         }
-        let mut tensor_buf: Vec<Option<BufRef>> = vec![None; g.tensors.len()];
-        for (k, o) in owner.iter().enumerate() {
-            if let Owner::Tensor(ti) = o {
-                tensor_buf[*ti] = Some(BufRef(mp.slot_of[k]));
+    }
+    // Constants: uploaded once, in the layout each consumer asks for (raw unless the op
+    // re-lays it out, e.g. packed conv weights); a layout shared by several nodes (the
+    // update blocks' 6 iterations) is uploaded once.
+    let mut constants = Vec::new();
+    let mut n_constants = 0;
+    let mut constant_bytes = 0;
+    let mut uploaded: std::collections::HashMap<(usize, String), BufRef> =
+        std::collections::HashMap::new();
+    let mut input_buf: Vec<Vec<(BufRef, bool)>> = Vec::with_capacity(g.nodes.len());
+    for n in &g.nodes {
+        let mut bufs = Vec::with_capacity(n.inputs.len());
+        for (k, &i) in n.inputs.iter().enumerate() {
+            let t = &g.tensors[i.idx()];
+            let TensorKind::Constant(c) = &t.kind else {
+                let b = tensor_buf[i.idx()]
+                    .ok_or_else(|| err!("node '{}': input '{}' has no buffer", n.name, t.name))?;
+                bufs.push((b, false));
+                continue;
+            };
+            let (key, data) = match n.op.gpu_constant_layout(k, c, gpu) {
+                Some((key, data)) => (key, Some(data)),
+                None => (String::new(), None),
+            };
+            if let Some(&b) = uploaded.get(&(i.idx(), key.clone())) {
+                bufs.push((b, data.is_some()));
+                continue;
+            }
+            let values = data.as_deref().unwrap_or(&c.data);
+            let bytes = values.len() as u64 * 4;
+            if bytes > max_bind {
+                bail!(
+                    "constant '{}' {} is {}, over this adapter's max storage binding size of {}",
+                    t.name,
+                    shape_str(&t.shape),
+                    fmt_bytes(bytes),
+                    fmt_bytes(max_bind)
+                );
+            }
+            let b = BufRef(nv + n_constants);
+            n_constants += 1;
+            if build {
+                constants.push((gpu.upload(&t.name, values)?, values.len()));
+            }
+            constant_bytes += bytes;
+            uploaded.insert((i.idx(), key), b);
+            if data.is_none() {
+                tensor_buf[i.idx()] = Some(b);
+            }
+            bufs.push((b, data.is_some()));
+        }
+        input_buf.push(bufs);
+    }
+    let dummy = BufRef(nv + n_constants);
+    let mut pending: Vec<PendingStep> = Vec::new();
+    for (ni, n) in g.nodes.iter().enumerate() {
+        let outputs = n
+            .outputs
+            .iter()
+            .map(|&o| {
+                Ok(GpuTensor {
+                    buf: tensor_buf[o.idx()]
+                        .ok_or_else(|| err!("node '{}': output has no buffer", n.name))?,
+                    shape: g.shape(o).to_vec(),
+                    relaid: false,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let io = GpuIo {
+            inputs: n
+                .inputs
+                .iter()
+                .zip(&input_buf[ni])
+                .map(|(&i, &(buf, relaid))| GpuTensor {
+                    buf,
+                    shape: g.shape(i).to_vec(),
+                    relaid,
+                })
+                .collect(),
+            outputs,
+            scratch: lt.scratch_of[ni].iter().map(|&k| BufRef(k)).collect(),
+        };
+        let mut enc = Encoder {
+            gpu,
+            node: ni,
+            node_name: &n.name,
+            dummy,
+            steps: &mut pending,
+            pipelines: build,
+        };
+        n.op.gpu(&mut enc, &io).map_err(|e| {
+            if e.0.contains(&n.name) {
+                e
+            } else {
+                e.context(format!("node '{}' ({})", n.name, n.op.kind()))
+            }
+        })?;
+    }
+    Ok(Recorded {
+        pending,
+        constants,
+        constant_bytes,
+        tensor_buf,
+    })
+}
+
+/// Pairs of values that one dispatch binds with different access (one read-only, one
+/// read-write): WebGPU forbids that for one buffer, so they must be in different arenas.
+fn conflicts(g: &Graph, lt: &Lifetimes, pending: &[PendingStep]) -> Result<Vec<(usize, usize)>> {
+    let nv = lt.intervals.len();
+    let mut out = Vec::new();
+    let (mut ro, mut rw) = (Vec::new(), Vec::new());
+    for p in pending {
+        ro.clear();
+        rw.clear();
+        for (i, b) in p.bindings.iter().enumerate() {
+            if b.0 >= nv {
+                continue; // a constant or the dummy: a buffer of its own
+            }
+            let binding = i as u32 + 1;
+            if let Ok(j) = p.access.binary_search_by_key(&binding, |&(b, _)| b) {
+                if p.access[j].1 {
+                    ro.push(b.0);
+                } else {
+                    rw.push(b.0);
+                }
             }
         }
-        // Constants: uploaded once, in the layout each consumer asks for (raw unless the op
-        // re-lays it out, e.g. packed conv weights); a layout shared by several nodes (the
-        // update blocks' 6 iterations) is uploaded once.
-        let mut constant_bytes = 0;
-        let mut uploaded: std::collections::HashMap<(usize, String), BufRef> =
-            std::collections::HashMap::new();
-        let mut input_buf: Vec<Vec<(BufRef, bool)>> = Vec::with_capacity(g.nodes.len());
-        for n in &g.nodes {
-            let mut bufs = Vec::with_capacity(n.inputs.len());
-            for (k, &i) in n.inputs.iter().enumerate() {
-                let t = &g.tensors[i.idx()];
-                let TensorKind::Constant(c) = &t.kind else {
-                    bufs.push((tensor_buf[i.idx()].unwrap(), false));
-                    continue;
-                };
-                let (key, data) = match n.op.gpu_constant_layout(k, c, &gpu) {
-                    Some((key, data)) => (key, Some(data)),
-                    None => (String::new(), None),
-                };
-                if let Some(&b) = uploaded.get(&(i.idx(), key.clone())) {
-                    bufs.push((b, data.is_some()));
-                    continue;
-                }
-                let values = data.as_deref().unwrap_or(&c.data);
-                let bytes = values.len() as u64 * 4;
-                if bytes > max_bind {
+        for &r in &ro {
+            for &w in &rw {
+                if r == w {
                     bail!(
-                        "constant '{}' {} is {}, over this adapter's max storage binding size of {}",
-                        t.name,
-                        shape_str(&t.shape),
-                        fmt_bytes(bytes),
-                        fmt_bytes(max_bind)
+                        "node '{}': kernel {} binds {} both read-only and read-write",
+                        g.nodes[p.node].name,
+                        p.label,
+                        owner_name(g, lt.owner[r])
                     );
                 }
-                let b = BufRef(buffers.len());
-                buffers.push(gpu.upload(&t.name, values)?);
-                buffer_words.push(values.len());
-                constant_bytes += bytes;
-                uploaded.insert((i.idx(), key), b);
-                if data.is_none() {
-                    tensor_buf[i.idx()] = Some(b);
-                }
-                bufs.push((b, data.is_some()));
+                out.push((r.min(w), r.max(w)));
             }
-            input_buf.push(bufs);
         }
-        let dummy = BufRef(buffers.len());
+    }
+    out.sort_unstable();
+    out.dedup();
+    Ok(out)
+}
+
+/// Bytes a value occupies in its arena and its binding size: its bytes rounded up to 16, at
+/// least 16 (a binding is never empty, and `array<vec4<f32>>` views of a tensor whose length
+/// is not a multiple of 4 keep their last vector in bounds).
+fn binding_bytes(bytes: u64) -> u64 {
+    bytes.max(16).div_ceil(16) * 16
+}
+
+fn guard_bytes(guard: bool) -> u64 {
+    if guard {
+        GUARD_WORDS as u64 * 4
+    } else {
+        0
+    }
+}
+
+/// The memory plan of `lt` within the adapter's limits (see the module docs).
+fn memory_plan(
+    limits: &wgpu::Limits,
+    g: &Graph,
+    lt: &Lifetimes,
+    conflicts: &[(usize, usize)],
+    opts: &CompileOptions,
+) -> Result<(MemoryPlan, PlanLimits)> {
+    let padded: Vec<Interval> = lt
+        .intervals
+        .iter()
+        .map(|v| Interval {
+            bytes: binding_bytes(v.bytes),
+            ..*v
+        })
+        .collect();
+    let align = (limits.min_storage_buffer_offset_alignment as u64).max(16);
+    if !opts.reuse {
+        return Ok((
+            plan::separate(&padded),
+            PlanLimits {
+                align,
+                max_arena: u64::MAX,
+            },
+        ));
+    }
+    // Gpu::storage_buffer rounds sizes up to 16: keep arena + guard words under the limit.
+    let mut cap = limits
+        .max_buffer_size
+        .saturating_sub(guard_bytes(opts.guard))
+        / 16
+        * 16;
+    if let Some(c) = opts.max_arena_bytes {
+        cap = cap.min(c);
+    }
+    let pl = PlanLimits {
+        align,
+        max_arena: cap,
+    };
+    let mp = plan::plan(&padded, conflicts, pl).map_err(|plan::TooLarge(i)| {
+        err!(
+            "{} of {} does not fit in an activation buffer of at most {} (max buffer size {})",
+            owner_name(g, lt.owner[i]),
+            fmt_bytes(lt.intervals[i].bytes),
+            fmt_bytes(cap),
+            fmt_bytes(limits.max_buffer_size)
+        )
+    })?;
+    plan::verify(&padded, conflicts, &mp, pl)
+        .map_err(|e| err!("internal: bad memory plan: {e}"))?;
+    Ok((mp, pl))
+}
+
+impl GpuProgram {
+    /// Compile `g` with `opts` (see [`CompileOptions`] and the module docs). Tensors in
+    /// `opts.keep` stay readable after a run, like the graph outputs.
+    pub fn compile(gpu: Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<GpuProgram> {
+        // 1. Lifetimes, dispatches (with value indices as buffer handles), the memory plan.
+        let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
+        let nv = lt.intervals.len();
+        let rec = record(&gpu, g, &lt, true)?;
+        let conflicts = conflicts(g, &lt, &rec.pending)?;
+        let (mp, _) = memory_plan(&gpu.limits, g, &lt, &conflicts, opts)?;
+        // 2. Buffers: arenas, then constants, then the dummy; a view per handle.
+        let extra = guard_bytes(opts.guard);
+        let mut buffers = Vec::new();
+        let mut buffer_words = Vec::new();
+        for (a, &b) in mp.arena_bytes.iter().enumerate() {
+            // Without reuse the guard words follow the value's own bytes.
+            let data = if opts.reuse { b } else { lt.intervals[a].bytes };
+            buffers.push(gpu.storage_buffer(&format!("arena{a}"), b.max(data + extra))?);
+            buffer_words.push((data / 4) as usize);
+        }
+        let n_arenas = buffers.len();
+        let mut views: Vec<View> = lt
+            .intervals
+            .iter()
+            .zip(&mp.place)
+            .map(|(v, p)| View {
+                buffer: p.arena,
+                offset: p.offset,
+                size: NonZeroU64::new(binding_bytes(v.bytes)),
+            })
+            .collect();
+        for (buf, words) in rec.constants {
+            views.push(View {
+                buffer: buffers.len(),
+                offset: 0,
+                size: None,
+            });
+            buffers.push(buf);
+            buffer_words.push(words);
+        }
+        views.push(View {
+            buffer: buffers.len(),
+            offset: 0,
+            size: None,
+        });
         buffers.push(gpu.storage_buffer("dummy", 16)?);
         buffer_words.push(4);
-        // 3. Record every node's dispatches.
-        let mut pending: Vec<PendingStep> = Vec::new();
-        for (ni, n) in g.nodes.iter().enumerate() {
-            let io = GpuIo {
-                inputs: n
-                    .inputs
-                    .iter()
-                    .zip(&input_buf[ni])
-                    .map(|(&i, &(buf, relaid))| GpuTensor {
-                        buf,
-                        shape: g.shape(i).to_vec(),
-                        relaid,
-                    })
-                    .collect(),
-                outputs: n
-                    .outputs
-                    .iter()
-                    .map(|&o| GpuTensor {
-                        buf: tensor_buf[o.idx()].unwrap(),
-                        shape: g.shape(o).to_vec(),
-                        relaid: false,
-                    })
-                    .collect(),
-                scratch: scratch_of[ni]
-                    .iter()
-                    .map(|&k| BufRef(mp.slot_of[k]))
-                    .collect(),
-            };
-            let mut enc = Encoder {
-                gpu: &gpu,
-                node: ni,
-                node_name: &n.name,
-                dummy,
-                steps: &mut pending,
-            };
-            n.op.gpu(&mut enc, &io).map_err(|e| {
-                if e.0.contains(&n.name) {
-                    e
-                } else {
-                    e.context(format!("node '{}' ({})", n.name, n.op.kind()))
-                }
-            })?;
-        }
-        // 4. One uniform buffer for all parameters, then the bind groups.
+        debug_assert_eq!(views.len(), buffers.len() - n_arenas + nv);
+        // 3. One uniform buffer for all parameters, then the bind groups.
+        let pending = rec.pending;
         let mut words: Vec<u32> = Vec::with_capacity(pending.len() * 64);
         for p in &pending {
             let mut w = p.params.clone();
@@ -280,28 +475,36 @@ impl GpuProgram {
         let scope = gpu.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let mut steps = Vec::with_capacity(pending.len());
         for (k, p) in pending.into_iter().enumerate() {
+            let Some(pipeline) = p.pipeline else {
+                bail!("internal: dispatch {} recorded without a pipeline", p.label);
+            };
             let mut entries = vec![wgpu::BindGroupEntry {
                 binding: 0,
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: &uniform,
                     offset: k as u64 * UNIFORM_SLOT,
-                    size: std::num::NonZeroU64::new(UNIFORM_SLOT),
+                    size: NonZeroU64::new(UNIFORM_SLOT),
                 }),
             }];
             for (i, b) in p.bindings.iter().enumerate() {
+                let v = views[b.0];
                 entries.push(wgpu::BindGroupEntry {
                     binding: i as u32 + 1,
-                    resource: buffers[b.0].as_entire_binding(),
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &buffers[v.buffer],
+                        offset: v.offset,
+                        size: v.size,
+                    }),
                 });
             }
             let bind_group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some(p.label),
-                layout: &p.pipeline.get_bind_group_layout(0),
+                layout: &pipeline.get_bind_group_layout(0),
                 entries: &entries,
             });
             steps.push(Step {
                 node: p.node,
-                pipeline: p.pipeline,
+                pipeline,
                 bind_group,
                 workgroups: p.workgroups,
             });
@@ -315,8 +518,9 @@ impl GpuProgram {
         }
         let stats = GpuStats {
             activation_bytes: mp.total_bytes(),
-            live_peak_bytes: plan::live_peak(iv),
-            constant_bytes,
+            live_peak_bytes: plan::live_peak(&lt.intervals),
+            constant_bytes: rec.constant_bytes,
+            arenas: n_arenas,
             buffers: buffers.len(),
             dispatches: steps.len(),
             pipelines: gpu.pipeline_count(),
@@ -325,13 +529,14 @@ impl GpuProgram {
             gpu,
             buffers,
             buffer_words,
-            tensor_buf,
+            views,
+            tensor_buf: rec.tensor_buf,
             tensor_numel: g.tensors.iter().map(|t| t.numel()).collect(),
             tensor_names: g.tensors.iter().map(|t| t.name.clone()).collect(),
             node_names: g.nodes.iter().map(|n| n.name.clone()).collect(),
             steps,
-            guard,
-            n_slots: mp.slot_bytes.len(),
+            guard: opts.guard,
+            n_arenas,
             stats,
         })
     }
@@ -340,17 +545,20 @@ impl GpuProgram {
         &self.gpu
     }
 
-    fn buf_of(&self, id: TensorId) -> Result<&wgpu::Buffer> {
+    /// The buffer and byte offset of a tensor.
+    fn view_of(&self, id: TensorId) -> Result<(&wgpu::Buffer, u64)> {
         let b = self
             .tensor_buf
             .get(id.idx())
             .copied()
             .flatten()
             .ok_or_else(|| err!("tensor id {} has no buffer", id.0))?;
-        Ok(&self.buffers[b.0])
+        let v = self.views[b.0];
+        Ok((&self.buffers[v.buffer], v.offset))
     }
 
-    /// Upload an input tensor (call before every run).
+    /// Upload an input tensor (call before every run: an input's memory is reused once its
+    /// last reader has run).
     pub fn set_input(&self, id: TensorId, data: &[f32]) -> Result<()> {
         let n = self.tensor_numel[id.idx()];
         if data.len() != n {
@@ -360,9 +568,12 @@ impl GpuProgram {
                 data.len()
             );
         }
-        self.gpu
-            .queue
-            .write_buffer(self.buf_of(id)?, 0, bytemuck::cast_slice(data));
+        let (buf, offset) = self.view_of(id)?;
+        if !data.is_empty() {
+            self.gpu
+                .queue
+                .write_buffer(buf, offset, bytemuck::cast_slice(data));
+        }
         Ok(())
     }
 
@@ -378,9 +589,10 @@ impl GpuProgram {
                 src.size() / 4
             );
         }
+        let (buf, offset) = self.view_of(id)?;
         let mut enc = self.gpu.device.create_command_encoder(&Default::default());
         if bytes > 0 {
-            enc.copy_buffer_to_buffer(src, 0, self.buf_of(id)?, 0, bytes);
+            enc.copy_buffer_to_buffer(src, 0, buf, offset, bytes);
         }
         self.gpu.queue.submit([enc.finish()]);
         Ok(())
@@ -389,8 +601,9 @@ impl GpuProgram {
     /// Read a tensor back (only meaningful for outputs/kept tensors after `run`, or for the
     /// outputs of the node just run in `run_nodes`).
     pub fn read(&self, id: TensorId) -> Result<Vec<f32>> {
+        let (buf, offset) = self.view_of(id)?;
         self.gpu
-            .read_f32(self.buf_of(id)?, 0, self.tensor_numel[id.idx()])
+            .read_f32(buf, (offset / 4) as usize, self.tensor_numel[id.idx()])
     }
 
     fn encode(&self, enc: &mut wgpu::CommandEncoder, steps: &[Step]) {
@@ -517,10 +730,12 @@ impl GpuProgram {
 
     /// Fill every activation buffer (data and guard words) with the sentinel / guard patterns.
     pub fn fill_sentinels(&self) -> Result<()> {
-        for (b, (buf, &w)) in self.buffers.iter().zip(&self.buffer_words).enumerate() {
-            if self.is_constant_or_dummy(b) {
-                continue;
-            }
+        for (buf, &w) in self
+            .buffers
+            .iter()
+            .zip(&self.buffer_words)
+            .take(self.n_arenas)
+        {
             let mut v = vec![SENTINEL; w];
             if self.guard {
                 v.extend(std::iter::repeat_n(GUARD_PATTERN, GUARD_WORDS));
@@ -532,26 +747,26 @@ impl GpuProgram {
         Ok(())
     }
 
-    fn is_constant_or_dummy(&self, b: usize) -> bool {
-        b >= self.n_slots
-    }
-
-    /// Verify that no kernel wrote past the end of any buffer (guard mode only).
+    /// Verify that no kernel wrote past the end of any activation buffer (guard mode only;
+    /// without reuse every value has its own buffer, so this checks every value).
     pub fn check_guards(&self) -> Result<()> {
         if !self.guard {
             return Ok(());
         }
-        for (b, (buf, &w)) in self.buffers.iter().zip(&self.buffer_words).enumerate() {
-            if self.is_constant_or_dummy(b) {
-                continue;
-            }
+        for (b, (buf, &w)) in self
+            .buffers
+            .iter()
+            .zip(&self.buffer_words)
+            .enumerate()
+            .take(self.n_arenas)
+        {
             let g = self.gpu.read_u32(buf, w, GUARD_WORDS)?;
             if let Some(k) = g.iter().position(|&v| v != GUARD_PATTERN) {
                 let names: Vec<&str> = self
                     .tensor_buf
                     .iter()
                     .enumerate()
-                    .filter(|(_, tb)| **tb == Some(BufRef(b)))
+                    .filter(|(_, tb)| tb.is_some_and(|r| self.views[r.0].buffer == b))
                     .map(|(i, _)| self.tensor_names[i].as_str())
                     .collect();
                 bail!(
@@ -564,65 +779,75 @@ impl GpuProgram {
     }
 }
 
-/// The memory plan of a graph for an adapter with `limits`, without creating any buffer or
-/// pipeline (`bicmp bench model --plan-only`).
+/// The memory plan of a graph for a device, without creating any buffer or pipeline
+/// (`bicmp bench model --plan-only`): the dispatches are recorded for their bindings only.
 #[derive(Clone, Debug)]
 pub struct PlanReport {
-    /// Values planned (tensors and scratch buffers).
-    pub values: usize,
+    /// Every value planned (tensors and scratch buffers): its name and lifetime (step 0 =
+    /// inputs, node i = step i + 1).
+    pub values: Vec<(String, Interval)>,
     /// Bytes of all activation buffers of the plan.
     pub plan_bytes: u64,
     /// Lower bound: the largest sum of simultaneously live values.
     pub live_peak_bytes: u64,
-    /// Size of every activation buffer.
-    pub buffers: Vec<u64>,
-    /// The step at which the live bytes peak (0 = inputs, node i = step i + 1) and the name
-    /// of the node that runs then.
-    pub peak_step: usize,
-    pub peak_node: String,
-    /// The values live at the peak step, largest first: (name, bytes).
-    pub live_at_peak: Vec<(String, u64)>,
+    /// Size of every activation buffer (arena).
+    pub arenas: Vec<u64>,
+    /// Offset alignment and arena cap the plan was made for.
+    pub limits: PlanLimits,
+    /// Value pairs that may not share an arena (read-only and read-write in one dispatch).
+    pub conflicts: usize,
+    /// What the plan would need if those pairs could share an arena (for comparison only).
+    pub plan_without_conflicts_bytes: u64,
 }
 
-pub fn plan_report(
-    limits: &wgpu::Limits,
-    g: &Graph,
-    reuse: bool,
-    keep: &[TensorId],
-) -> Result<PlanReport> {
-    let lt = lifetimes(g, keep, limits.max_storage_buffer_binding_size)?;
-    let iv = &lt.intervals;
-    let mp = plan::plan(iv, reuse);
-    let step = plan::peak_step(iv);
-    let mut live: Vec<(String, u64)> = iv
-        .iter()
-        .zip(&lt.owner)
-        .filter(|(v, _)| v.first <= step && step <= v.last)
-        .map(|(v, o)| (owner_name(g, *o), v.bytes))
-        .collect();
-    live.sort_by_key(|(_, b)| std::cmp::Reverse(*b));
+impl PlanReport {
+    /// Live bytes at every step.
+    pub fn live_by_step(&self) -> Vec<u64> {
+        let iv: Vec<Interval> = self.values.iter().map(|(_, v)| *v).collect();
+        plan::live_bytes(&iv)
+    }
+
+    /// The values live at `step`, largest first: (name, bytes).
+    pub fn live_at(&self, step: usize) -> Vec<(&str, u64)> {
+        let mut live: Vec<(&str, u64)> = self
+            .values
+            .iter()
+            .filter(|(_, v)| v.first <= step && step <= v.last)
+            .map(|(n, v)| (n.as_str(), v.bytes))
+            .collect();
+        live.sort_by_key(|&(_, b)| std::cmp::Reverse(b));
+        live
+    }
+}
+
+pub fn plan_report(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<PlanReport> {
+    let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
+    let rec = record(gpu, g, &lt, false)?;
+    let conflicts = conflicts(g, &lt, &rec.pending)?;
+    let (mp, limits) = memory_plan(&gpu.limits, g, &lt, &conflicts, opts)?;
+    let (free, _) = memory_plan(&gpu.limits, g, &lt, &[], opts)?;
     Ok(PlanReport {
-        values: iv.len(),
+        values: lt
+            .owner
+            .iter()
+            .zip(&lt.intervals)
+            .map(|(o, v)| (owner_name(g, *o), *v))
+            .collect(),
         plan_bytes: mp.total_bytes(),
-        live_peak_bytes: plan::live_peak(iv),
-        buffers: mp.slot_bytes.clone(),
-        peak_step: step,
-        peak_node: match step {
-            0 => "(inputs)".to_string(),
-            s => g
-                .nodes
-                .get(s - 1)
-                .map(|n| n.name.clone())
-                .unwrap_or_else(|| "(end)".into()),
-        },
-        live_at_peak: live,
+        live_peak_bytes: plan::live_peak(&lt.intervals),
+        arenas: mp.arena_bytes.clone(),
+        limits,
+        conflicts: conflicts.len(),
+        plan_without_conflicts_bytes: free.total_bytes(),
     })
 }
 
 fn owner_name(g: &Graph, o: Owner) -> String {
     match o {
-        Owner::Tensor(t) => g.tensors[t].name.clone(),
-        Owner::Scratch { node, k } => format!("{} (scratch {k})", g.nodes[node].name),
+        Owner::Tensor(t) => format!("tensor '{}'", g.tensors[t].name),
+        Owner::Scratch { node, k } => {
+            format!("scratch buffer {k} of node '{}'", g.nodes[node].name)
+        }
     }
 }
 
@@ -658,7 +883,7 @@ pub fn lifetimes(g: &Graph, keep: &[TensorId], max_bind: u64) -> Result<Lifetime
             TensorKind::Input => 0,
             TensorKind::Value => t.producer.unwrap_or(0) + 1,
         };
-        if t.bytes() > max_bind {
+        if binding_bytes(t.bytes()) > max_bind {
             bail!(
                 "tensor '{}' {} is {}, over this adapter's max storage binding size of {}",
                 t.name,
@@ -684,7 +909,7 @@ pub fn lifetimes(g: &Graph, keep: &[TensorId], max_bind: u64) -> Result<Lifetime
         let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| g.shape(i)).collect();
         for (k, words) in n.op.scratch(&shapes).into_iter().enumerate() {
             let bytes = words as u64 * 4;
-            if bytes > max_bind {
+            if binding_bytes(bytes) > max_bind {
                 bail!(
                     "node '{}': scratch buffer {k} of {} is over this adapter's max storage binding size of {}",
                     n.name,
@@ -706,4 +931,203 @@ pub fn lifetimes(g: &Graph, keep: &[TensorId], max_bind: u64) -> Result<Lifetime
         owner,
         scratch_of,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::graph::{Backend, CompileOptions, Graph, Program, TensorId};
+    use crate::ops::{harness::test_gpu, Act, BinOp, Binary, Concat, Conv2d, InstanceNorm, Rng};
+    use crate::ops::{Slice, Unary};
+    use crate::Tensor;
+    use std::sync::Arc;
+
+    /// A small graph: a concat `p` of the inputs cut into four slices, whose tanh `t0..t3`
+    /// fill the memory `p` frees (at offsets 0, 1920, 3840, 5760), summed pairwise into `v`;
+    /// a residual conv, an instance norm (scratch buffers), a concat, a slice and an input read
+    /// again at the end; outputs `e` and `y`.
+    fn graph() -> (Arc<Graph>, Vec<(TensorId, Tensor)>, Vec<TensorId>) {
+        let mut rng = Rng::new(7);
+        let mut g = Graph::new();
+        let x = g.input("x", &[1, 4, 10, 12]);
+        let z = g.input("z", &[1, 4, 10, 12]);
+        let p = g.op1("p", Concat { axis: 1 }, &[x, z, x, z]).unwrap();
+        let s: Vec<TensorId> = (0..4)
+            .map(|k| {
+                let sl = Slice {
+                    axis: 1,
+                    start: 4 * k,
+                    len: 4,
+                };
+                g.op1(&format!("s{k}"), sl, &[p]).unwrap()
+            })
+            .collect();
+        let t: Vec<TensorId> = (0..4)
+            .map(|k| g.op1(&format!("t{k}"), Unary(Act::Tanh), &[s[k]]).unwrap())
+            .collect();
+        let add = || Binary::new(BinOp::Add);
+        let u0 = g.op1("u0", add(), &[t[0], t[1]]).unwrap();
+        let u1 = g.op1("u1", add(), &[t[2], t[3]]).unwrap();
+        let v = g.op1("v", add(), &[u0, u1]).unwrap();
+        let w = g.constant("w", rng.tensor(&[4, 4, 3, 3], 0.3));
+        let a = g
+            .op1("a", Conv2d::new(1, 1).with_residual(), &[v, w, v])
+            .unwrap();
+        let b = g.op1("b", InstanceNorm::new(Act::Relu), &[a]).unwrap();
+        let c = g.op1("c", Concat { axis: 1 }, &[a, b]).unwrap();
+        let d = g
+            .op1(
+                "d",
+                Slice {
+                    axis: 1,
+                    start: 2,
+                    len: 4,
+                },
+                &[c],
+            )
+            .unwrap();
+        let e = g.op1("e", Binary::new(BinOp::Add), &[d, z]).unwrap();
+        let y = g.op1("y", Unary(Act::Tanh), &[e]).unwrap();
+        g.mark_output(e);
+        g.mark_output(y);
+        let inputs = vec![
+            (x, rng.tensor(&[1, 4, 10, 12], 1.0)),
+            (z, rng.tensor(&[1, 4, 10, 12], 1.0)),
+        ];
+        (Arc::new(g), inputs, vec![e, y, b])
+    }
+
+    /// Outputs, stats, whether some value sits at a nonzero offset of its arena, and the
+    /// largest arena's data bytes.
+    fn run(b: &Backend, opts: CompileOptions) -> (Vec<Tensor>, super::GpuStats, bool, u64) {
+        let (g, inputs, read) = graph();
+        let mut p = Program::compile(b, g, opts).unwrap();
+        if let Some(gp) = p.gpu_program() {
+            gp.fill_sentinels().unwrap();
+        }
+        let mut out = Vec::new();
+        for _ in 0..2 {
+            for (id, t) in &inputs {
+                p.set_input(*id, t).unwrap();
+            }
+            p.run().unwrap();
+            out = read.iter().map(|&id| p.read(id).unwrap()).collect();
+        }
+        if let Some(gp) = p.gpu_program() {
+            gp.check_guards().unwrap();
+        }
+        let stats = p
+            .gpu_program()
+            .map(|gp| gp.stats.clone())
+            .unwrap_or_default();
+        let offsets = p
+            .gpu_program()
+            .is_some_and(|gp| gp.views.iter().any(|v| v.offset > 0));
+        let largest = p.gpu_program().map_or(0, |gp| {
+            gp.buffer_words[..gp.n_arenas]
+                .iter()
+                .max()
+                .copied()
+                .unwrap_or(0) as u64
+                * 4
+        });
+        (out, stats, offsets, largest)
+    }
+
+    #[test]
+    fn arena_plans_give_the_same_bits_as_own_buffers() {
+        let Some(gpu) = test_gpu() else { return };
+        let (_, _, read) = graph();
+        let keep = vec![read[2]];
+        let own = CompileOptions {
+            reuse: false,
+            guard: true,
+            keep: keep.clone(),
+            ..Default::default()
+        };
+        let (want, st_own, off, _) = run(&gpu, own);
+        assert!(!off);
+        assert_eq!(st_own.arenas, st_own.buffers - 2); // + the weights and the dummy
+        let (cpu, _, _, _) = run(
+            &Backend::Cpu,
+            CompileOptions {
+                keep: keep.clone(),
+                ..Default::default()
+            },
+        );
+        for (g, c) in want.iter().zip(&cpu) {
+            let d = crate::tensor::diff(&g.data, &c.data);
+            assert!(
+                d.max_abs <= 1e-5 * d.max_abs_ref.max(1.0) && d.non_finite == 0,
+                "{d}"
+            );
+        }
+        // The default cap; arenas capped at 10 KiB; capped at the largest tensor (the 7680-byte
+        // `p`), with guard words after each arena.
+        for (cap, guard) in [(None, false), (Some(10240), false), (Some(7680), true)] {
+            let opts = CompileOptions {
+                keep: keep.clone(),
+                max_arena_bytes: cap,
+                guard,
+                ..Default::default()
+            };
+            let (got, st, off, largest) = run(&gpu, opts);
+            assert!(off, "no value at a nonzero offset");
+            assert!(st.activation_bytes >= st.live_peak_bytes);
+            assert!(st.activation_bytes < st_own.activation_bytes, "{st:?}");
+            if let Some(c) = cap {
+                assert!(largest <= c, "arena of {largest} B over the cap {c}");
+                assert!(
+                    st.arenas as u64 >= st.activation_bytes.div_ceil(c),
+                    "{st:?}"
+                );
+            }
+            for ((g, w), name) in got.iter().zip(&want).zip(["e", "y", "b"]) {
+                let differ = g
+                    .data
+                    .iter()
+                    .zip(&w.data)
+                    .filter(|(a, b)| a.to_bits() != b.to_bits())
+                    .count();
+                assert_eq!(differ, 0, "{name} with cap {cap:?}: values differ");
+            }
+        }
+    }
+
+    #[test]
+    fn oversized_values_are_refused_with_their_name_size_and_the_limit() {
+        let Some(gpu) = test_gpu() else { return };
+        let Backend::Gpu(dev) = &gpu else { return };
+        let max = dev.limits.max_storage_buffer_binding_size;
+        let mut g = Graph::new();
+        let big = (max / 4 + 1) as usize;
+        let x = g.input("x", &[1, big]);
+        let y = g.op1("big_tanh", Unary(Act::Tanh), &[x]).unwrap();
+        g.mark_output(y);
+        let e = Program::compile(&gpu, Arc::new(g), CompileOptions::default())
+            .err()
+            .expect("a tensor over the binding limit must be refused");
+        let m = e.to_string();
+        assert!(
+            m.contains("'x'") && m.contains("max storage binding size"),
+            "{m}"
+        );
+        assert!(m.contains(&crate::gpu::fmt_bytes(max)), "{m}");
+        // An arena cap below a tensor's size names the tensor too.
+        let (g, _, _) = graph();
+        let e = Program::compile(
+            &gpu,
+            g,
+            CompileOptions {
+                max_arena_bytes: Some(1024),
+                ..Default::default()
+            },
+        )
+        .err()
+        .expect("a tensor over the arena cap must be refused");
+        assert!(
+            e.to_string()
+                .contains("does not fit in an activation buffer of at most 1.0 KiB"),
+            "{e}"
+        );
+    }
 }

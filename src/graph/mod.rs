@@ -59,9 +59,9 @@ impl TensorInfo {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct BufRef(pub(crate) usize);
 
-/// A tensor as a GPU op sees it: its buffer and shape. The buffer may be larger than the
-/// tensor (memory-plan slots are shared): kernels must take sizes from their parameters,
-/// never from `arrayLength`.
+/// A tensor as a GPU op sees it: its buffer and shape. The buffer is a binding of the
+/// tensor's range of an arena (see [`gpu`]), rounded up to 16 bytes: kernels must take sizes
+/// from their parameters, never from `arrayLength`.
 #[derive(Clone, Debug)]
 pub struct GpuTensor {
     pub buf: BufRef,

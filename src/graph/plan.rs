@@ -1,8 +1,18 @@
 //! Lifetime-based memory plan: every value (tensor or scratch buffer) lives from the step that
-//! writes it to the last step that reads it; values whose lifetimes do not overlap share a
-//! buffer ("slot"). Greedy in production order: take the smallest free slot that fits, else grow
-//! the largest free slot, else open a new one. A node's outputs never share a slot with its
-//! inputs, because an input stays live through the node that reads it.
+//! writes it to the last step that reads it, and gets a place `(arena, byte offset)` such that
+//! values whose lifetimes overlap never overlap in memory. A node's outputs never share memory
+//! with its inputs, because an input stays live through the node that reads it.
+//!
+//! Placement is "greedy by size" (as in TFLite's and ratchet's arena planners): values are
+//! placed largest first, each at the lowest aligned offset where it collides with no already
+//! placed value of overlapping lifetime. Arenas are capped (the adapter's `max_buffer_size`);
+//! a value that fits in no existing arena under the cap opens a new one.
+//!
+//! Conflicts: WebGPU forbids binding one buffer both read-only and read-write in a dispatch,
+//! even at disjoint ranges, so a value a dispatch reads through a `var<storage, read>` and a
+//! value the same dispatch writes must live in different arenas. The GPU executor derives these
+//! pairs from the recorded dispatches; each value goes to the arena, among those holding none
+//! of its conflicting values, that grows least (a new arena "grows" by the value's size).
 
 /// One value to place: `bytes`, and the first and last step (inclusive) it is live.
 #[derive(Clone, Copy, Debug)]
@@ -12,20 +22,47 @@ pub struct Interval {
     pub last: usize,
 }
 
+impl Interval {
+    /// Whether the two values are live at a common step.
+    pub fn lifetimes_overlap(&self, o: &Interval) -> bool {
+        self.first <= o.last && o.first <= self.last
+    }
+}
+
+/// What the device allows.
+#[derive(Clone, Copy, Debug)]
+pub struct PlanLimits {
+    /// Every offset is a multiple of this (`min_storage_buffer_offset_alignment`); at least 1.
+    pub align: u64,
+    /// Largest arena in bytes (`max_buffer_size`, or smaller).
+    pub max_arena: u64,
+}
+
+/// Where a value lives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Placement {
+    pub arena: usize,
+    pub offset: u64,
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct MemoryPlan {
-    /// Slot index of each interval.
-    pub slot_of: Vec<usize>,
-    /// Size of each slot in bytes.
-    pub slot_bytes: Vec<u64>,
+    /// Place of each interval.
+    pub place: Vec<Placement>,
+    /// Bytes of each arena (the end of its highest value).
+    pub arena_bytes: Vec<u64>,
 }
 
 impl MemoryPlan {
-    /// Total bytes of all slots: the activation memory the plan needs.
+    /// Total bytes of all arenas: the activation memory the plan needs.
     pub fn total_bytes(&self) -> u64 {
-        self.slot_bytes.iter().sum()
+        self.arena_bytes.iter().sum()
     }
 }
+
+/// A value larger than [`PlanLimits::max_arena`] (index into the intervals).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TooLarge(pub usize);
 
 /// Live bytes at every step (index = step).
 pub fn live_bytes(iv: &[Interval]) -> Vec<u64> {
@@ -60,63 +97,226 @@ pub fn peak_step(iv: &[Interval]) -> usize {
     live.iter().position(|&b| b == peak).unwrap_or(0)
 }
 
-/// Plan `iv`; with `reuse == false` every value gets its own slot.
-pub fn plan(iv: &[Interval], reuse: bool) -> MemoryPlan {
+fn align_up(x: u64, a: u64) -> u64 {
+    x.div_ceil(a) * a
+}
+
+/// Every value in its own arena at offset 0 (no reuse: op tests with guard words).
+pub fn separate(iv: &[Interval]) -> MemoryPlan {
+    MemoryPlan {
+        place: (0..iv.len())
+            .map(|arena| Placement { arena, offset: 0 })
+            .collect(),
+        arena_bytes: iv.iter().map(|v| v.bytes).collect(),
+    }
+}
+
+/// Plan `iv` within `limits` (greedy by size, see the module docs). `conflicts` are pairs of
+/// values (indices into `iv`) that must not share an arena.
+///
+/// When a value fits in no hole, appending it to an arena and opening a new arena cost the
+/// same now; a new arena leaves more freedom to later values kept apart by conflicts (the
+/// residual blocks' chains of full-resolution tensors: 1.07x the live peak instead of 1.41x
+/// on the network), appending keeps fewer buffers. Both are tried; the smaller plan wins.
+pub fn plan(
+    iv: &[Interval],
+    conflicts: &[(usize, usize)],
+    limits: PlanLimits,
+) -> Result<MemoryPlan, TooLarge> {
+    if let Some(i) = iv.iter().position(|v| v.bytes > limits.max_arena) {
+        return Err(TooLarge(i));
+    }
+    let a = greedy_by_size(iv, conflicts, limits, true);
+    let b = greedy_by_size(iv, conflicts, limits, false);
+    let key = |p: &MemoryPlan| (p.total_bytes(), p.arena_bytes.len());
+    Ok(if key(&b) <= key(&a) { b } else { a })
+}
+
+fn greedy_by_size(
+    iv: &[Interval],
+    conflicts: &[(usize, usize)],
+    limits: PlanLimits,
+    open_on_tie: bool,
+) -> MemoryPlan {
+    let align = limits.align.max(1);
+    let mut apart: Vec<Vec<usize>> = vec![Vec::new(); iv.len()];
+    for &(a, b) in conflicts {
+        if a != b && a < iv.len() && b < iv.len() {
+            apart[a].push(b);
+            apart[b].push(a);
+        }
+    }
     let mut order: Vec<usize> = (0..iv.len()).collect();
-    order.sort_by_key(|&i| (iv[i].first, std::cmp::Reverse(iv[i].bytes)));
-    let mut slot_of = vec![usize::MAX; iv.len()];
-    let mut slot_bytes: Vec<u64> = Vec::new();
-    // For each slot: the last step at which its current occupant is live.
-    let mut busy_until: Vec<usize> = Vec::new();
+    order.sort_by_key(|&i| (std::cmp::Reverse(iv[i].bytes), iv[i].first, i));
+    let mut place = vec![
+        Placement {
+            arena: usize::MAX,
+            offset: 0
+        };
+        iv.len()
+    ];
+    let mut arena_bytes: Vec<u64> = Vec::new();
+    // Values placed in each arena.
+    let mut members: Vec<Vec<usize>> = Vec::new();
+    let mut busy: Vec<(u64, u64)> = Vec::new();
     for &i in &order {
         let v = iv[i];
-        if !reuse {
-            slot_of[i] = slot_bytes.len();
-            slot_bytes.push(v.bytes);
-            busy_until.push(v.last);
-            continue;
+        // Best arena: the first where the value fits without growing it; else the one that
+        // grows least within the cap; else a new one.
+        let mut best: Option<(u64, usize, u64)> = None; // (growth, arena, offset)
+        for (a, m) in members.iter().enumerate() {
+            if apart[i].iter().any(|&j| place[j].arena == a) {
+                continue;
+            }
+            busy.clear();
+            busy.extend(
+                m.iter()
+                    .filter(|&&j| iv[j].lifetimes_overlap(&v) && iv[j].bytes > 0)
+                    .map(|&j| (place[j].offset, place[j].offset + iv[j].bytes)),
+            );
+            busy.sort_unstable();
+            let off = lowest_fit(&busy, v.bytes, align);
+            if off + v.bytes > limits.max_arena {
+                continue;
+            }
+            let growth = (off + v.bytes).saturating_sub(arena_bytes[a]);
+            if best.is_none_or(|(g, _, _)| growth < g) {
+                best = Some((growth, a, off));
+            }
+            if growth == 0 {
+                break;
+            }
         }
-        let free: Vec<usize> = (0..slot_bytes.len())
-            .filter(|&s| busy_until[s] < v.first)
-            .collect();
-        let best_fit = free
-            .iter()
-            .copied()
-            .filter(|&s| slot_bytes[s] >= v.bytes)
-            .min_by_key(|&s| slot_bytes[s]);
-        let s = match best_fit {
-            Some(s) => s,
-            None => match free.iter().copied().max_by_key(|&s| slot_bytes[s]) {
-                Some(s) => {
-                    slot_bytes[s] = v.bytes;
-                    s
-                }
-                None => {
-                    slot_bytes.push(v.bytes);
-                    busy_until.push(0);
-                    slot_bytes.len() - 1
-                }
-            },
+        let t = align_up(v.bytes, align);
+        let (a, off) = match best {
+            // A new arena costs the value's bytes; the alignment padding of appending is not
+            // worth an extra buffer.
+            Some((g, a, off)) if g < t || (g == t && !open_on_tie) => (a, off),
+            _ => {
+                members.push(Vec::new());
+                arena_bytes.push(0);
+                (members.len() - 1, 0)
+            }
         };
-        slot_of[i] = s;
-        busy_until[s] = v.last;
+        place[i] = Placement {
+            arena: a,
+            offset: off,
+        };
+        members[a].push(i);
+        arena_bytes[a] = arena_bytes[a].max(off + v.bytes);
     }
-    MemoryPlan {
-        slot_of,
-        slot_bytes,
+    MemoryPlan { place, arena_bytes }
+}
+
+/// Check a plan independently of how it was made: every place is aligned and inside its
+/// arena, every arena is within the cap, conflicting values are in different arenas, and values
+/// live at the same step never share a byte.
+pub fn verify(
+    iv: &[Interval],
+    conflicts: &[(usize, usize)],
+    p: &MemoryPlan,
+    l: PlanLimits,
+) -> Result<(), String> {
+    if p.place.len() != iv.len() {
+        return Err(format!("{} places for {} values", p.place.len(), iv.len()));
     }
+    for (k, (v, pl)) in iv.iter().zip(&p.place).enumerate() {
+        let Some(&arena) = p.arena_bytes.get(pl.arena) else {
+            return Err(format!(
+                "value {k} in arena {} of {}",
+                pl.arena,
+                p.arena_bytes.len()
+            ));
+        };
+        if pl.offset % l.align.max(1) != 0 || pl.offset + v.bytes > arena {
+            return Err(format!(
+                "value {k} of {} B at {pl:?}: unaligned or outside its arena of {arena} B",
+                v.bytes
+            ));
+        }
+    }
+    if let Some(b) = p.arena_bytes.iter().find(|&&b| b > l.max_arena) {
+        return Err(format!("arena of {b} B over the cap of {} B", l.max_arena));
+    }
+    for &(a, b) in conflicts {
+        if p.place[a].arena == p.place[b].arena {
+            return Err(format!(
+                "conflicting values {a} and {b} share arena {}",
+                p.place[a].arena
+            ));
+        }
+    }
+    let steps = iv
+        .iter()
+        .map(|v| v.last.max(v.first) + 1)
+        .max()
+        .unwrap_or(0);
+    let mut starts: Vec<Vec<usize>> = vec![Vec::new(); steps];
+    for (k, v) in iv.iter().enumerate() {
+        if v.bytes > 0 {
+            starts[v.first].push(k);
+        }
+    }
+    let mut live: Vec<usize> = Vec::new();
+    let mut ranges: Vec<(usize, u64, u64, usize)> = Vec::new();
+    for (s, new) in starts.iter().enumerate() {
+        live.retain(|&k| iv[k].last >= s);
+        live.extend(new);
+        ranges.clear();
+        ranges.extend(live.iter().map(|&k| {
+            let pl = p.place[k];
+            (pl.arena, pl.offset, pl.offset + iv[k].bytes, k)
+        }));
+        ranges.sort_unstable();
+        for w in ranges.windows(2) {
+            if w[0].0 == w[1].0 && w[0].2 > w[1].1 {
+                return Err(format!(
+                    "step {s}: values {} and {} overlap in arena {}",
+                    w[0].3, w[1].3, w[0].0
+                ));
+            }
+        }
+    }
+    if p.total_bytes() < live_peak(iv) {
+        return Err("plan smaller than the live peak".into());
+    }
+    Ok(())
+}
+
+/// The lowest `align`-ed offset where `bytes` fit between the `busy` ranges (sorted by start).
+fn lowest_fit(busy: &[(u64, u64)], bytes: u64, align: u64) -> u64 {
+    let mut cand = 0;
+    for &(s, e) in busy {
+        if cand + bytes <= s {
+            break;
+        }
+        cand = cand.max(align_up(e, align));
+    }
+    cand
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn overlaps(a: &Interval, b: &Interval) -> bool {
-        a.first <= b.last && b.first <= a.last
+    fn lim(align: u64) -> PlanLimits {
+        PlanLimits {
+            align,
+            max_arena: u64::MAX,
+        }
+    }
+
+    fn check(iv: &[Interval], conflicts: &[(usize, usize)], p: &MemoryPlan, l: PlanLimits) {
+        if let Err(e) = verify(iv, conflicts, p, l) {
+            panic!("{e}");
+        }
+        // Never worse than giving every value its own (aligned) buffer.
+        let own: u64 = iv.iter().map(|v| align_up(v.bytes, l.align)).sum();
+        assert!(p.total_bytes() <= own);
     }
 
     #[test]
-    fn chain_reuses_two_slots() {
+    fn chain_needs_two_values() {
         // x0 -> x1 -> x2 -> x3, each read only by the next step.
         let iv: Vec<Interval> = (0..4)
             .map(|k| Interval {
@@ -125,14 +325,94 @@ mod tests {
                 last: k + 1,
             })
             .collect();
-        let p = plan(&iv, true);
-        assert_eq!(p.slot_bytes.len(), 2);
+        let p = plan(&iv, &[], lim(4)).unwrap();
+        check(&iv, &[], &p, lim(4));
+        assert_eq!(p.arena_bytes.len(), 1);
         assert_eq!(p.total_bytes(), 200);
         assert_eq!(live_peak(&iv), 200);
+        // With 256-byte alignment the second value would start at 256 in the same arena (356
+        // bytes): two arenas of 100 are smaller.
+        let p = plan(&iv, &[], lim(256)).unwrap();
+        check(&iv, &[], &p, lim(256));
+        assert_eq!(p.arena_bytes, vec![100, 100]);
     }
 
     #[test]
-    fn never_overlapping_values_in_one_slot() {
+    fn small_values_fill_the_holes_of_big_ones() {
+        // A big value dies at step 2; two small ones live during it but start after a big one
+        // that is live at the same time: they go into the space the first big value frees.
+        let iv = [
+            Interval {
+                bytes: 1000,
+                first: 0,
+                last: 2,
+            },
+            Interval {
+                bytes: 1000,
+                first: 2,
+                last: 5,
+            },
+            Interval {
+                bytes: 400,
+                first: 3,
+                last: 5,
+            },
+            Interval {
+                bytes: 500,
+                first: 4,
+                last: 5,
+            },
+        ];
+        let p = plan(&iv, &[], lim(4)).unwrap();
+        check(&iv, &[], &p, lim(4));
+        assert_eq!(p.total_bytes(), 2000);
+        assert_eq!(live_peak(&iv), 2000);
+    }
+
+    #[test]
+    fn conflicting_values_go_to_different_arenas() {
+        // x -> y -> z, each node reading its input read-only and writing its output: x and y
+        // conflict, y and z conflict; z can reuse x's memory in x's arena.
+        let iv: Vec<Interval> = (0..3)
+            .map(|k| Interval {
+                bytes: 64,
+                first: k,
+                last: k + 1,
+            })
+            .collect();
+        let conflicts = [(0, 1), (1, 2)];
+        let p = plan(&iv, &conflicts, lim(4)).unwrap();
+        check(&iv, &conflicts, &p, lim(4));
+        assert_eq!(p.arena_bytes, vec![64, 64]);
+        assert_eq!(p.place[0], p.place[2]);
+    }
+
+    #[test]
+    fn arena_cap_opens_new_arenas_and_refuses_oversized_values() {
+        let iv: Vec<Interval> = (0..5)
+            .map(|_| Interval {
+                bytes: 300,
+                first: 0,
+                last: 3,
+            })
+            .collect();
+        let l = PlanLimits {
+            align: 4,
+            max_arena: 700,
+        };
+        let p = plan(&iv, &[], l).unwrap();
+        check(&iv, &[], &p, l);
+        // Two per arena, so three arenas (five arenas of 300 are as small but more buffers).
+        assert_eq!(p.arena_bytes, vec![600, 600, 300]);
+        let l = PlanLimits {
+            align: 32,
+            max_arena: 299,
+        };
+        assert_eq!(plan(&iv, &[], l).unwrap_err(), TooLarge(0));
+    }
+
+    #[test]
+    fn random_lifetimes_never_share_memory() {
         let mut seed = 12345u64;
         let mut rnd = || {
             seed = seed
@@ -140,34 +420,55 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             (seed >> 33) as usize
         };
-        for _ in 0..50 {
-            let iv: Vec<Interval> = (0..60)
+        let mut worst = 0.0f64;
+        for round in 0..300 {
+            let n = 1 + rnd() % 80;
+            let iv: Vec<Interval> = (0..n)
                 .map(|_| {
                     let first = rnd() % 40;
+                    // Mostly multiples of 4 like tensors, some odd sizes and empty values.
+                    let bytes = match rnd() % 10 {
+                        0 => 0,
+                        1 => 1 + (rnd() % 999) as u64,
+                        _ => 4 * (1 + (rnd() % 5000) as u64),
+                    };
                     Interval {
-                        bytes: 1 + (rnd() % 1000) as u64,
+                        bytes,
                         first,
-                        last: first + rnd() % 10,
+                        last: first + rnd() % 12,
                     }
                 })
                 .collect();
-            let p = plan(&iv, true);
+            let align = [1, 4, 32, 256][round % 4];
+            let biggest = iv.iter().map(|v| v.bytes).max().unwrap_or(0);
+            let max_arena = match round % 3 {
+                0 => u64::MAX,
+                1 => biggest.max(1),
+                _ => biggest + (rnd() % 30000) as u64,
+            };
+            let l = PlanLimits { align, max_arena };
+            let p = plan(&iv, &[], l).unwrap();
+            check(&iv, &[], &p, l);
+            if max_arena == u64::MAX && align <= 4 {
+                worst = worst.max(p.total_bytes() as f64 / live_peak(&iv).max(1) as f64);
+            }
+            // Conflicts between some values of overlapping lifetime (as in one dispatch).
+            let mut conflicts = Vec::new();
             for a in 0..iv.len() {
-                assert!(p.slot_bytes[p.slot_of[a]] >= iv[a].bytes);
                 for b in a + 1..iv.len() {
-                    if p.slot_of[a] == p.slot_of[b] {
-                        assert!(
-                            !overlaps(&iv[a], &iv[b]),
-                            "{:?} and {:?} share a slot",
-                            iv[a],
-                            iv[b]
-                        );
+                    if iv[a].lifetimes_overlap(&iv[b]) && rnd() % 4 == 0 {
+                        conflicts.push((a, b));
                     }
                 }
             }
-            assert!(p.total_bytes() >= live_peak(&iv));
-            let noreuse = plan(&iv, false);
-            assert_eq!(noreuse.slot_bytes.len(), iv.len());
+            let pc = plan(&iv, &conflicts, l).unwrap();
+            check(&iv, &conflicts, &pc, l);
+            let sep = separate(&iv);
+            check(&iv, &conflicts, &sep, lim(1));
+            assert_eq!(sep.arena_bytes.len(), iv.len());
         }
+        // Greedy by size on random lifetimes lands well within 1.5x of the lower bound.
+        eprintln!("worst plan / live peak {worst:.3}");
+        assert!(worst < 1.5, "worst plan / live peak {worst:.3}");
     }
 }

@@ -40,12 +40,17 @@ impl Backend {
 
 #[derive(Clone, Debug)]
 pub struct CompileOptions {
-    /// Share buffers between values with disjoint lifetimes (the memory plan).
+    /// GPU: place values with disjoint lifetimes in shared memory (the memory plan: ranges of
+    /// a few arena buffers); false: every value gets a buffer of its own.
     pub reuse: bool,
-    /// GPU only: guard words after every buffer, sentinel fill before runs (op tests).
+    /// GPU only: guard words after every activation buffer, sentinel fill before runs (op
+    /// tests, with `reuse: false` so that every value is checked).
     pub guard: bool,
     /// Tensors to keep readable after a run, besides the graph outputs.
     pub keep: Vec<TensorId>,
+    /// GPU only: cap on each arena buffer (default: the adapter's max buffer size); a plan
+    /// that needs more opens further arenas.
+    pub max_arena_bytes: Option<u64>,
 }
 
 impl Default for CompileOptions {
@@ -54,6 +59,7 @@ impl Default for CompileOptions {
             reuse: true,
             guard: false,
             keep: Vec::new(),
+            max_arena_bytes: None,
         }
     }
 }
@@ -61,7 +67,7 @@ impl Default for CompileOptions {
 #[derive(Clone, Debug, Default)]
 pub struct ProgramStats {
     /// Bytes of activation buffers (GPU: the memory plan's total; CPU: peak live bytes of the
-    /// last run).
+    /// last run, every tensor being freed after its last reader).
     pub activation_bytes: u64,
     /// Lower bound: largest sum of simultaneously live values.
     pub live_peak_bytes: u64,
@@ -93,13 +99,7 @@ impl Program {
                 values: HashMap::new(),
                 peak: 0,
             },
-            Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(
-                gpu.clone(),
-                &graph,
-                opts.reuse,
-                opts.guard,
-                &opts.keep,
-            )?),
+            Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(gpu.clone(), &graph, &opts)?),
         };
         Ok(Program {
             graph,

@@ -158,7 +158,7 @@ pub fn check_op_seeded(case: Case, tol: f64, seed: u64) -> Vec<Diff> {
     let opts = CompileOptions {
         reuse: false,
         guard: true,
-        keep: Vec::new(),
+        ..Default::default()
     };
     let mut gp =
         Program::compile(&backend, g.clone(), opts).unwrap_or_else(|e| panic!("{kind}: {e}"));
