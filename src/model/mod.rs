@@ -111,6 +111,14 @@ impl Model {
         let ev10 =
             n.g.op1("event_stack.rearrange", rearrange, &[event_stack])?;
 
+        // Context encoder first: its full-resolution residual stage (three 64-channel maps live
+        // at once) is the network's memory peak; run later, the 1/4 and 1/8 features of both
+        // branches would be live on top of it (480x640: live peak 272 -> 246 MiB).
+        let s = "stereo_matching_net";
+        let (fmap4, fmap8) = encoder::context_encoder(&mut n, &format!("{s}.f_net_V"), image)?;
+        dump.name(&mut n, fmap4, "stage.fnet_V.fmap4");
+        dump.name(&mut n, fmap8, "stage.fnet_V.fmap8");
+
         // imgCMPStereo: frame + adapted voxel.
         let p = "image_modality_feat";
         let rv = adapter::reconstruction(&mut n, &format!("{p}.reconstration_net"), event_voxel)?;
@@ -164,10 +172,6 @@ impl Model {
         }
 
         // Fusion head.
-        let s = "stereo_matching_net";
-        let (fmap4, fmap8) = encoder::context_encoder(&mut n, &format!("{s}.f_net_V"), image)?;
-        dump.name(&mut n, fmap4, "stage.fnet_V.fmap4");
-        dump.name(&mut n, fmap8, "stage.fnet_V.fmap8");
         let every_mask = opts.predictions || opts.dump;
         let mut predictions = Vec::new();
 
