@@ -80,8 +80,8 @@ struct BenchArgs {
     /// `model`: weights file (default: the seeded weights; timings don't depend on values).
     #[arg(long)]
     weights: Option<std::path::PathBuf>,
-    /// `model`: only build the graph and print its memory plan (plan total, live peak, the
-    /// largest tensors live at the peak) for the adapter's limits; nothing runs.
+    /// `model`: only build the graph and print its memory plan for the adapter's limits (plan
+    /// total, arenas, live peak, the largest values live at each block's peak); nothing runs.
     #[arg(long)]
     plan_only: bool,
 }
