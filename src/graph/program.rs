@@ -66,8 +66,10 @@ impl Default for CompileOptions {
 
 #[derive(Clone, Debug, Default)]
 pub struct ProgramStats {
-    /// Bytes of activation buffers (GPU: the memory plan's total; CPU: peak live bytes of the
-    /// last run, every tensor being freed after its last reader).
+    /// Bytes of activation buffers. GPU: the memory plan's total (arena buffers). CPU: the peak
+    /// live tensor bytes of the last run, every tensor being freed after its last reader (not
+    /// counted: the program's own copy of the inputs, kept for the next run, and temporaries
+    /// inside an op).
     pub activation_bytes: u64,
     /// Lower bound: largest sum of simultaneously live values.
     pub live_peak_bytes: u64,
