@@ -254,15 +254,42 @@ pub fn run_model(
         },
         event_voxel: rng.tensor(&[1, 5, h, w], 1.0),
     };
-    runner.run(&inputs)?; // warm-up (pipelines, caches)
+    // reps == 0: only the profiled run (its total stands in for the timed median).
     let mut times_s = Vec::new();
-    for _ in 0..reps.max(1) {
-        let t = Instant::now();
-        runner.run(&inputs)?;
-        times_s.push(t.elapsed().as_secs_f64());
+    if reps > 0 {
+        runner.run(&inputs)?; // warm-up (pipelines, caches)
+        for _ in 0..reps {
+            let t = Instant::now();
+            runner.run(&inputs)?;
+            times_s.push(t.elapsed().as_secs_f64());
+        }
+    } else {
+        runner.set_inputs(&inputs)?;
     }
     let per_node = runner.program.profile()?;
+    if reps == 0 {
+        times_s.push(per_node.iter().sum());
+    }
     let g = runner.program.graph();
+    // BICMP_PROFILE_NODES=FILE: per-node times as TSV (for kernel tuning).
+    if let Ok(path) = std::env::var("BICMP_PROFILE_NODES") {
+        let mut tsv = String::from("node\tkind\tinputs\tmacs\tseconds\n");
+        for (n, &s) in g.nodes.iter().zip(&per_node) {
+            let shapes: Vec<String> = n
+                .inputs
+                .iter()
+                .map(|&i| crate::tensor::shape_str(g.shape(i)))
+                .collect();
+            tsv += &format!(
+                "{}\t{}\t{}\t{}\t{s:.6}\n",
+                n.name,
+                n.op.kind(),
+                shapes.join(" "),
+                g.node_macs(n)
+            );
+        }
+        crate::io::atomic_write(std::path::Path::new(&path), tsv.as_bytes())?;
+    }
     let mut stages: Vec<(String, f64, u64)> = Vec::new();
     for (n, &s) in g.nodes.iter().zip(&per_node) {
         let st = stage_of(&n.name).to_string();

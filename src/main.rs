@@ -68,7 +68,8 @@ struct BenchArgs {
     /// Only cases whose name contains this.
     #[arg(long)]
     filter: Option<String>,
-    /// Timed repetitions per case (the median is reported).
+    /// Timed repetitions per case (the median is reported); `model` with 0: only one profiled
+    /// run (its per-node total is reported; BICMP_PROFILE_NODES=FILE writes per-node times).
     #[arg(long, default_value_t = 5)]
     reps: usize,
     /// `model`: input height.

@@ -41,16 +41,18 @@ fn case3_inputs() -> (Inputs, Tensor) {
 
     let r = read_safetensors(&data("golden/case3.safetensors.zst")).unwrap();
     let bgr = &r["input.image_bgr_u8"];
-    assert_eq!(bgr.shape, vec![1, 3, 480, 640]);
-    // The official batch: 2 * (u8 / 255.0) - 1.0 in float64, cast to float32.
-    let image = Tensor::new(
-        &bgr.shape,
-        bgr.bytes
-            .iter()
-            .map(|&u| (2.0 * (u as f64 / 255.0) - 1.0) as f32)
-            .collect(),
-    )
-    .unwrap();
+    // [H, W, 3] in B, G, R order (the official loader's PIL RGB flipped to BGR).
+    assert_eq!(bgr.shape, vec![480, 640, 3]);
+    // The network's [1, 3, H, W]: 2 * (u8 / 255.0) - 1.0 in float64, cast to float32.
+    let (h, w) = (480, 640);
+    let mut data = vec![0f32; 3 * h * w];
+    for c in 0..3 {
+        for p in 0..h * w {
+            let u = bgr.bytes[p * 3 + c];
+            data[c * h * w + p] = (2.0 * (u as f64 / 255.0) - 1.0) as f32;
+        }
+    }
+    let image = Tensor::new(&[1, 3, h, w], data).unwrap();
     let want = r["output.disparity"].to_f32();
     assert_eq!(want.shape, vec![1, 1, 480, 640]);
     (

@@ -353,11 +353,17 @@ impl Runner {
         Ok(Runner { model, program })
     }
 
-    pub fn run(&mut self, inputs: &Inputs) -> Result<Outputs> {
+    /// Upload the three inputs (what [`Self::run`] does first).
+    pub fn set_inputs(&mut self, inputs: &Inputs) -> Result<()> {
         let m = &self.model;
         self.program.set_input(m.image, &inputs.image)?;
         self.program.set_input(m.event_stack, &inputs.event_stack)?;
-        self.program.set_input(m.event_voxel, &inputs.event_voxel)?;
+        self.program.set_input(m.event_voxel, &inputs.event_voxel)
+    }
+
+    pub fn run(&mut self, inputs: &Inputs) -> Result<Outputs> {
+        self.set_inputs(inputs)?;
+        let m = &self.model;
         let mut dump = BTreeMap::new();
         if m.dump.is_empty() {
             self.program.run()?;
