@@ -195,6 +195,34 @@ pub fn run_case(
     })
 }
 
+/// The GEMM crate alone at the implicit-GEMM shape of a conv (M = Cout, K = Cin*kh*kw,
+/// N = output pixels), both threads: the rate the CPU conv2d is measured against (issue 2
+/// aims at least half of it).
+pub fn gemm_reference(name: &str, m: usize, k: usize, n: usize, reps: usize) -> BenchResult {
+    let mut rng = Rng::new(2);
+    let a = rng.tensor(&[m, k], 0.1).data;
+    let b = rng.tensor(&[k, n], 1.0).data;
+    let mut c = vec![0f32; m * n];
+    crate::ops::conv2d::gemm_into(&mut c, n, 0, m, n, k, &a, &b, n);
+    let mut times = Vec::new();
+    for _ in 0..reps.max(1) {
+        let t = Instant::now();
+        crate::ops::conv2d::gemm_into(&mut c, n, 0, m, n, k, &a, &b, n);
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(|x, y| x.total_cmp(y));
+    let med = times[times.len() / 2];
+    BenchResult {
+        name: name.to_string(),
+        backend: "cpu".into(),
+        median_s: med,
+        min_s: times[0],
+        gflops: 2.0 * (m * n * k) as f64 / med / 1e9,
+        gbps: 4.0 * (m * k + k * n + m * n) as f64 / med / 1e9,
+        timer: "wall clock (gemm crate only)",
+    }
+}
+
 pub fn print_header() {
     println!(
         "{:<38} {:>11} {:>11} {:>9} {:>8}  timer",

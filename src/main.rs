@@ -146,6 +146,15 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
             let r = bicmp::bench::run_case(b, c, 1, a.reps.max(1))?;
             bicmp::bench::print_row(&r);
         }
+        if a.what == "ops" && !b.is_gpu() && a.filter.is_none() {
+            bicmp::bench::print_row(&bicmp::bench::gemm_reference(
+                "gemm crate 128x1152 @ 1152x19200",
+                128,
+                1152,
+                19200,
+                a.reps,
+            ));
+        }
     }
     Ok(())
 }

@@ -409,8 +409,14 @@ pub fn infer(session: &mut Session, req: &InferRequest) -> Result<InferResult> {
     let image = prepare_frame(&session.backend, req.frame, req.calib, req.frame_warped)?;
     t.frame = t0.elapsed();
     let (h, w) = (image.shape[2], image.shape[3]);
-    let (event_stack, event_voxel, report) =
-        prepare_events(&session.backend, req.events, req.rectify_map, req.t_us, h, w)?;
+    let (event_stack, event_voxel, report) = prepare_events(
+        &session.backend,
+        req.events,
+        req.rectify_map,
+        req.t_us,
+        h,
+        w,
+    )?;
     t.events_read = report.read_time;
     t.events_represent = report.represent_time;
     let t1 = Instant::now();

@@ -32,12 +32,23 @@ fn case3_inputs() -> (Inputs, Tensor) {
     let t_end = expected["t_end"].as_i64().unwrap();
     let map = common::case1_map_formula();
     let mut reader = bicmp::events::open(&data("case1/events.h5")).unwrap();
-    let (stack, voxel, _) =
-        represent_with(reader.as_mut(), Some(&map), t_end, &RepresentOptions::default()).unwrap();
+    let (stack, voxel, _) = represent_with(
+        reader.as_mut(),
+        Some(&map),
+        t_end,
+        &RepresentOptions::default(),
+    )
+    .unwrap();
     // The event path is exact (events_fixtures tests it in detail): the same digests as the
     // official representations.
-    assert_eq!(sha_f32(&stack), expected["event_stack_sha256"].as_str().unwrap());
-    assert_eq!(sha_f32(&voxel), expected["event_voxel_sha256"].as_str().unwrap());
+    assert_eq!(
+        sha_f32(&stack),
+        expected["event_stack_sha256"].as_str().unwrap()
+    );
+    assert_eq!(
+        sha_f32(&voxel),
+        expected["event_voxel_sha256"].as_str().unwrap()
+    );
 
     let r = read_safetensors(&data("golden/case3.safetensors.zst")).unwrap();
     let bgr = &r["input.image_bgr_u8"];

@@ -221,7 +221,8 @@ impl GpuProgram {
         // re-lays it out, e.g. packed conv weights); a layout shared by several nodes (the
         // update blocks' 6 iterations) is uploaded once.
         let mut constant_bytes = 0;
-        let mut uploaded: std::collections::HashMap<(usize, String), BufRef> = std::collections::HashMap::new();
+        let mut uploaded: std::collections::HashMap<(usize, String), BufRef> =
+            std::collections::HashMap::new();
         let mut input_buf: Vec<Vec<(BufRef, bool)>> = Vec::with_capacity(g.nodes.len());
         for n in &g.nodes {
             let mut bufs = Vec::with_capacity(n.inputs.len());

@@ -102,7 +102,12 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     /// GPU only: a different memory layout for constant input `input` (e.g. packed
     /// weights), as `(layout key, values)`. Computed once when the program is compiled; nodes
     /// asking for the same key of the same constant share one upload. `None`: as stored.
-    fn gpu_constant_layout(&self, _input: usize, _t: &Tensor, _gpu: &crate::gpu::Gpu) -> Option<(String, Vec<f32>)> {
+    fn gpu_constant_layout(
+        &self,
+        _input: usize,
+        _t: &Tensor,
+        _gpu: &crate::gpu::Gpu,
+    ) -> Option<(String, Vec<f32>)> {
         None
     }
     /// Multiply-accumulate count (for benchmarks and the cost report).

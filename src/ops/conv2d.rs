@@ -316,11 +316,30 @@ impl Conv2d {
             .f(self.act.alpha())
             .u(self.bias as usize)
             .u(self.residual as usize);
-        let bias = if self.bias { io.inputs[2].buf } else { enc.dummy() };
-        let res = if self.residual { io.inputs[2 + self.bias as usize].buf } else { enc.dummy() };
+        let bias = if self.bias {
+            io.inputs[2].buf
+        } else {
+            enc.dummy()
+        };
+        let res = if self.residual {
+            io.inputs[2 + self.bias as usize].buf
+        } else {
+            enc.dummy()
+        };
         let mut wg = grid(tiles as u64)?;
         wg[2] = g.n as u32;
-        enc.dispatch(&k, p.words(), &[io.inputs[0].buf, io.inputs[1].buf, bias, res, io.outputs[0].buf], wg)
+        enc.dispatch(
+            &k,
+            p.words(),
+            &[
+                io.inputs[0].buf,
+                io.inputs[1].buf,
+                bias,
+                res,
+                io.outputs[0].buf,
+            ],
+            wg,
+        )
     }
 }
 
