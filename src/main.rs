@@ -52,6 +52,8 @@ enum Cmd {
     Infer(bicmp::cli::InferArgs),
     /// Disparity for every sample of DSEC sequences, in the DSEC submission format.
     Sequence(bicmp::eval::sequence_cli::SequenceArgs),
+    /// The whole pipeline on the bundled DSEC-style sample, outputs and metrics in a folder.
+    Demo(bicmp::demo::DemoArgs),
 }
 
 #[derive(Args)]
@@ -160,6 +162,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::RunTensors(a) => bicmp::cli::run_tensors(&a),
         Cmd::Infer(a) => bicmp::cli::infer(&a),
         Cmd::Sequence(a) => bicmp::eval::sequence_cli::run(&a),
+        Cmd::Demo(a) => bicmp::demo::run(&a),
     }
 }
 
