@@ -18,7 +18,7 @@
 //! keeps the demo near a minute: the whole frame on a hardware GPU and on the cpu backend
 //! (20-55 s for the network on 2 shared cores), [`SOFTWARE_CROP`] (320x240) on a software
 //! Vulkan device (lavapipe, any `DeviceType::Cpu` adapter: about 10x slower than the cpu
-//! backend, 30-40 s at that size, several minutes for the whole frame). `--full` runs the
+//! backend here: about 40 s at that size, several minutes for the whole frame). `--full` runs the
 //! whole frame anywhere, `--size WxH` any centred crop.
 //!
 //! **Weights.** Without `--weights` the demo runs on the deterministic seeded test weights
