@@ -18,8 +18,8 @@
 //! keeps the demo near a minute: the whole frame on a hardware GPU and on the cpu backend
 //! (20-55 s for the network on 2 shared cores), [`SOFTWARE_CROP`] (320x240) on a software
 //! Vulkan device (lavapipe, any `DeviceType::Cpu` adapter: about 10x slower than the cpu
-//! backend here: about 40 s at that size, several minutes for the whole frame). `--full` runs the
-//! whole frame anywhere, `--size WxH` any centred crop.
+//! backend here, about 40 s at that size, several minutes for the whole frame). `--full`
+//! runs the whole frame anywhere, `--size WxH` any centred crop.
 //!
 //! **Weights.** Without `--weights` the demo runs on the deterministic seeded test weights
 //! ([`Weights::seeded`]): everything is computed for real but the disparity is meaningless,
@@ -628,8 +628,12 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     for (p, what) in &written {
         println!("wrote {} ({what})", p.display());
     }
+    let abs = match std::fs::canonicalize(&a.out) {
+        Ok(p) if a.out.is_relative() => format!(" ({})", p.display()),
+        _ => String::new(),
+    };
     println!(
-        "done in {:.1} s on {}: outputs in {}",
+        "done in {:.1} s on {}: outputs in {}{abs}",
         secs(t_all.elapsed()),
         session.backend.describe(),
         a.out.display()
