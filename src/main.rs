@@ -52,6 +52,8 @@ enum Cmd {
     Infer(bicmp::cli::InferArgs),
     /// Disparity for every sample of DSEC sequences, in the DSEC submission format.
     Sequence(bicmp::eval::sequence_cli::SequenceArgs),
+    /// The whole pipeline on the bundled DSEC-style sample, outputs and metrics in a folder.
+    Demo(bicmp::demo::DemoArgs),
 }
 
 #[derive(Args)]
@@ -68,7 +70,8 @@ struct BenchArgs {
     /// Only cases whose name contains this.
     #[arg(long)]
     filter: Option<String>,
-    /// Timed repetitions per case (the median is reported).
+    /// Timed repetitions per case (the median is reported); `model` with 0: only one profiled
+    /// run (its per-node total is reported; BICMP_PROFILE_NODES=FILE writes per-node times).
     #[arg(long, default_value_t = 5)]
     reps: usize,
     /// `model`: input height.
@@ -153,6 +156,15 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
             let r = bicmp::bench::run_case(b, c, 1, a.reps.max(1))?;
             bicmp::bench::print_row(&r);
         }
+        if a.what == "ops" && !b.is_gpu() && a.filter.is_none() {
+            bicmp::bench::print_row(&bicmp::bench::gemm_reference(
+                "gemm crate 128x1152 @ 1152x19200",
+                128,
+                1152,
+                19200,
+                a.reps,
+            ));
+        }
     }
     Ok(())
 }
@@ -168,6 +180,7 @@ fn run(cli: Cli) -> bicmp::Result<()> {
         Cmd::RunTensors(a) => bicmp::cli::run_tensors(&a),
         Cmd::Infer(a) => bicmp::cli::infer(&a),
         Cmd::Sequence(a) => bicmp::eval::sequence_cli::run(&a),
+        Cmd::Demo(a) => bicmp::demo::run(&a),
     }
 }
 
