@@ -993,21 +993,28 @@ mod tests {
             (x, rng.tensor(&[1, 4, 10, 12], 1.0)),
             (z, rng.tensor(&[1, 4, 10, 12], 1.0)),
         ];
-        (Arc::new(g), inputs, vec![e, y, b])
+        (Arc::new(g), inputs, vec![e, y, b, t[1], t[3]])
     }
 
-    /// Outputs, stats, whether some value sits at a nonzero offset of its arena, and the
-    /// largest arena's data bytes.
-    fn run(b: &Backend, opts: CompileOptions) -> (Vec<Tensor>, super::GpuStats, bool, u64) {
+    /// Outputs, stats, whether some value / input / tensor read back sits at a nonzero offset
+    /// of its arena, and the largest arena's data bytes.
+    fn run(b: &Backend, opts: CompileOptions) -> (Vec<Tensor>, super::GpuStats, [bool; 3], u64) {
         let (g, inputs, read) = graph();
         let mut p = Program::compile(b, g, opts).unwrap();
         if let Some(gp) = p.gpu_program() {
             gp.fill_sentinels().unwrap();
         }
         let mut out = Vec::new();
-        for _ in 0..2 {
+        for round in 0..2 {
             for (id, t) in &inputs {
-                p.set_input(*id, t).unwrap();
+                match p.gpu_program() {
+                    // The second run copies the inputs from device buffers.
+                    Some(gp) if round == 1 => {
+                        let src = gp.gpu().upload("test input", &t.data).unwrap();
+                        gp.set_input_buffer(*id, &src).unwrap();
+                    }
+                    _ => p.set_input(*id, t).unwrap(),
+                }
             }
             p.run().unwrap();
             out = read.iter().map(|&id| p.read(id).unwrap()).collect();
@@ -1022,6 +1029,15 @@ mod tests {
         let offsets = p
             .gpu_program()
             .is_some_and(|gp| gp.views.iter().any(|v| v.offset > 0));
+        // Whether an input, and a tensor read back, sit at nonzero offsets.
+        let at_offset = |ids: &[TensorId]| {
+            p.gpu_program().is_some_and(|gp| {
+                ids.iter()
+                    .any(|id| gp.tensor_buf[id.idx()].is_some_and(|b| gp.views[b.0].offset > 0))
+            })
+        };
+        let input_ids: Vec<TensorId> = inputs.iter().map(|(id, _)| *id).collect();
+        let offsets = [offsets, at_offset(&input_ids), at_offset(&read)];
         let largest = p.gpu_program().map_or(0, |gp| {
             gp.buffer_words[..gp.n_arenas]
                 .iter()
@@ -1037,7 +1053,7 @@ mod tests {
     fn arena_plans_give_the_same_bits_as_own_buffers() {
         let Some(gpu) = test_gpu() else { return };
         let (_, _, read) = graph();
-        let keep = vec![read[2]];
+        let keep = read[2..].to_vec();
         let own = CompileOptions {
             reuse: false,
             guard: true,
@@ -1045,7 +1061,7 @@ mod tests {
             ..Default::default()
         };
         let (want, st_own, off, _) = run(&gpu, own);
-        assert!(!off);
+        assert_eq!(off, [false; 3]);
         assert_eq!(st_own.arenas, st_own.buffers - 2); // + the weights and the dummy
         let (cpu, _, _, _) = run(
             &Backend::Cpu,
@@ -1063,6 +1079,7 @@ mod tests {
         }
         // The default cap; arenas capped at 10 KiB; capped at the largest tensor (the 7680-byte
         // `p`), with guard words after each arena.
+        let mut seen_offsets = [true, false, false];
         for (cap, guard) in [(None, false), (Some(10240), false), (Some(7680), true)] {
             let opts = CompileOptions {
                 keep: keep.clone(),
@@ -1071,7 +1088,9 @@ mod tests {
                 ..Default::default()
             };
             let (got, st, off, largest) = run(&gpu, opts);
-            assert!(off, "no value at a nonzero offset");
+            assert!(off[0], "no value at a nonzero offset");
+            seen_offsets[1] |= off[1];
+            seen_offsets[2] |= off[2];
             assert!(st.activation_bytes >= st.live_peak_bytes);
             assert!(st.activation_bytes < st_own.activation_bytes, "{st:?}");
             if let Some(c) = cap {
@@ -1081,7 +1100,7 @@ mod tests {
                     "{st:?}"
                 );
             }
-            for ((g, w), name) in got.iter().zip(&want).zip(["e", "y", "b"]) {
+            for ((g, w), name) in got.iter().zip(&want).zip(["e", "y", "b", "t1", "t3"]) {
                 let differ = g
                     .data
                     .iter()
@@ -1091,6 +1110,8 @@ mod tests {
                 assert_eq!(differ, 0, "{name} with cap {cap:?}: values differ");
             }
         }
+        // set_input, set_input_buffer and read were exercised at nonzero offsets.
+        assert_eq!(seen_offsets, [true; 3]);
     }
 
     #[test]
