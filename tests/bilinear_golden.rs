@@ -7,7 +7,7 @@
 //! The CPU reference must be bit-identical (same f32 operations, FMAs included); the GPU is held
 //! to the intermediates tolerance of reference/README.md (rel_l2 <= 2e-5, max_abs <=
 //! 5e-5 * max(1, max|ref|)), its bit-identical share is printed.
-//! Reads /work/shared/reference directly for now and SKIPS (with a message) when it is absent.
+//! Reads the copy of case 2's tensors in tests/data/golden.
 
 use bicmp::graph::{Backend, CompileOptions, Graph, Program};
 use bicmp::ops::BilinearAC;
@@ -15,15 +15,11 @@ use bicmp::tensor::{diff, get_f32, read_safetensors};
 use std::path::Path;
 use std::sync::Arc;
 
-const CASE2: &str = "/work/shared/reference/case2_small.safetensors";
-
 #[test]
 fn bilinear_matches_official_resizes_in_case2() {
-    if !Path::new(CASE2).exists() {
-        eprintln!("SKIP: {CASE2} not found (golden bilinear test)");
-        return;
-    }
-    let r = read_safetensors(Path::new(CASE2)).unwrap();
+    let case2 =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden/case2.safetensors.zst");
+    let r = read_safetensors(&case2).unwrap();
     let mut pairs = vec![(
         "iter.s8.5.up4".to_string(),
         "iter.s4.0.disp_in".to_string(),

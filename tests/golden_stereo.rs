@@ -12,22 +12,14 @@ use bicmp::ops::{Act, Conv2d, ConvexUp, DispPyramid, GruRh, GruUpdate, Gwc, Look
 use bicmp::tensor::{diff, get_f32, read_safetensors, RawTensor};
 use bicmp::Tensor;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::Path;
 use std::sync::Arc;
 
+/// Case 2's reference tensors: the copy in tests/data (every stage tensor of
+/// ../shared/reference/case2_small.safetensors, zstd-compressed), so the test runs everywhere.
 fn reference() -> Option<BTreeMap<String, RawTensor>> {
-    let dir = std::env::var("BICMP_REFERENCE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|_| PathBuf::from("/work/shared/reference"));
-    let path = dir.join("case2_small.safetensors");
-    if !path.exists() {
-        eprintln!(
-            "SKIP golden stereo test: {} is absent (set BICMP_REFERENCE_DIR)",
-            path.display()
-        );
-        return None;
-    }
-    Some(read_safetensors(&path).unwrap_or_else(|e| panic!("{e}")))
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden/case2.safetensors.zst");
+    Some(read_safetensors(&p).unwrap_or_else(|e| panic!("{e}")))
 }
 
 fn check(what: &str, got: &Tensor, want: &Tensor) {

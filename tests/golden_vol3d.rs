@@ -14,15 +14,11 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-const REFERENCE: &str = "/work/shared/reference/case2_small.safetensors";
-
+/// Case 2's reference tensors: the copy in tests/data (every stage tensor of
+/// ../shared/reference/case2_small.safetensors, zstd-compressed), so the test runs everywhere.
 fn reference() -> Option<BTreeMap<String, RawTensor>> {
-    let p = Path::new(REFERENCE);
-    if !p.exists() {
-        eprintln!("SKIP golden 3-D test: {REFERENCE} is absent");
-        return None;
-    }
-    Some(read_safetensors(p).unwrap())
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden/case2.safetensors.zst");
+    Some(read_safetensors(&p).unwrap_or_else(|e| panic!("{e}")))
 }
 
 // ---- seeded weights -------------------------------------------------------------------------
