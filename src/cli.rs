@@ -158,6 +158,9 @@ pub fn infer(a: &InferArgs) -> Result<()> {
         None => Some(crate::io::export::OFFICIAL_COLOR_RANGE),
     };
     let backend = Backend::from_name(&a.backend)?;
+    if let Some(n) = backend.software_notice() {
+        eprintln!("{n}");
+    }
     let mut s = Session::new(backend, weights, ModelOptions::default());
     let req = InferRequest {
         frame: &a.frame,

@@ -213,10 +213,7 @@ impl Region {
 /// Whether the backend is a GPU backend on a software Vulkan adapter (lavapipe and other
 /// `DeviceType::Cpu` devices).
 pub fn is_software_gpu(backend: &Backend) -> bool {
-    match backend {
-        Backend::Cpu => false,
-        Backend::Gpu(g) => g.info.device_type == wgpu::DeviceType::Cpu,
-    }
+    backend.is_software_gpu()
 }
 
 /// The network's region and why: `--full`, `--size`, else by device kind (see the module

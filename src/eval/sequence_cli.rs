@@ -525,6 +525,9 @@ pub fn run(a: &SequenceArgs) -> Result<()> {
     let t_load = Instant::now();
     let weights = pipeline::load_weights(&a.weights)?;
     let backend = Backend::from_name(&a.backend)?;
+    if let Some(n) = backend.software_notice() {
+        eprintln!("{n}");
+    }
     let load_time = t_load.elapsed();
     let mut session = Session::new(backend, weights, ModelOptions::default());
 

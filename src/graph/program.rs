@@ -36,6 +36,22 @@ impl Backend {
     pub fn is_gpu(&self) -> bool {
         matches!(self, Backend::Gpu(_))
     }
+    /// A GPU backend on a software Vulkan adapter (lavapipe and other `DeviceType::Cpu`
+    /// devices): correct, but much slower than the CPU backend on the same cores.
+    pub fn is_software_gpu(&self) -> bool {
+        matches!(self, Backend::Gpu(g) if g.info.device_type == wgpu::DeviceType::Cpu)
+    }
+    /// A one-line notice for commands that run the network: on a software adapter, say so
+    /// and point at `--backend cpu`.
+    pub fn software_notice(&self) -> Option<String> {
+        match self {
+            Backend::Gpu(g) if self.is_software_gpu() => Some(format!(
+                "note: the gpu backend is running on {}, a software Vulkan device (no hardware GPU was found or chosen): results are the same, but the network takes minutes per 640x480 frame there; --backend cpu is several times faster on this machine",
+                g.info.name
+            )),
+            _ => None,
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
