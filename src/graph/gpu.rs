@@ -996,6 +996,32 @@ mod tests {
         (Arc::new(g), inputs, vec![e, y, b, t[1], t[3]])
     }
 
+    /// An input whose memory the plan reuses is not readable after a run (it would return
+    /// whatever value took its place); kept inputs are.
+    #[test]
+    fn reused_inputs_are_not_read_back() {
+        let Some(b) = test_gpu() else { return };
+        let (g, inputs, _) = graph();
+        let x = inputs[0].0;
+        let mut p = Program::compile(&b, g.clone(), CompileOptions::default()).unwrap();
+        for (id, t) in &inputs {
+            p.set_input(*id, t).unwrap();
+        }
+        p.run().unwrap();
+        let e = p.read(x).unwrap_err().0;
+        assert!(e.contains("'x'") && e.contains("reused"), "{e}");
+        let opts = CompileOptions {
+            keep: vec![x],
+            ..CompileOptions::default()
+        };
+        let mut p = Program::compile(&b, g, opts).unwrap();
+        for (id, t) in &inputs {
+            p.set_input(*id, t).unwrap();
+        }
+        p.run().unwrap();
+        assert_eq!(p.read(x).unwrap().data, inputs[0].1.data);
+    }
+
     /// Outputs, stats, whether some value / input / tensor read back sits at a nonzero offset
     /// of its arena, and the largest arena's data bytes.
     fn run(b: &Backend, opts: CompileOptions) -> (Vec<Tensor>, super::GpuStats, [bool; 3], u64) {

@@ -284,10 +284,20 @@ impl Program {
                     ),
                 }
             }
-            Inner::Gpu(p) => Ok(Tensor {
-                shape,
-                data: p.read(id)?,
-            }),
+            Inner::Gpu(p) => {
+                // The memory plan reuses an input's range after its last reader: after a run
+                // it may hold another value, so only outputs and kept inputs read back.
+                if !self.graph.outputs.contains(&id) && !self.keep.contains(&id) {
+                    bail!(
+                        "input '{}' cannot be read back from the GPU program: its memory is reused after its last reader (keep it with CompileOptions::keep)",
+                        self.graph.name(id)
+                    );
+                }
+                Ok(Tensor {
+                    shape,
+                    data: p.read(id)?,
+                })
+            }
         }
     }
 
