@@ -19,7 +19,7 @@ struct Params {
     cin: u32, h: u32, w: u32,
     cout: u32, ho: u32, wo: u32,
     ph: u32, pw: u32,
-    n_pix: u32, tiles_n: u32, tiles: u32, coutp: u32,
+    n_pix: u32, coutp: u32, tiles_n: u32, tiles: u32,
     act: u32, alpha: f32, has_bias: u32, has_res: u32,
 }
 

@@ -210,65 +210,37 @@ impl Op for Conv2d {
         let g = self
             .geo(&io.inputs[0].shape, &io.inputs[1].shape)
             .map_err(crate::Error)?;
+        // The geometry defines both kernel families share.
+        let base = |shader| {
+            Kernel::new(shader, "main")
+                .define("KH", g.kh as i64)
+                .define("KW", g.kw as i64)
+                .define("SH", self.stride.0 as i64)
+                .define("SW", self.stride.1 as i64)
+        };
+        let n_pix = g.ho * g.wo;
         if io.inputs[1].relaid {
-            return self.gpu_subgroup(enc, io, &g);
+            // conv2d_sg.wgsl on the weights packed by gpu_constant_layout.
+            let (bm, rn) = sg_tile(g.cout);
+            let coutp = g.cout.div_ceil(bm) * bm;
+            let tiles_n = n_pix.div_ceil(SG_NT * rn);
+            let k = base("conv2d_sg.wgsl")
+                .define("BQ", (bm / 4) as i64)
+                .define("RN", rn as i64);
+            return self.dispatch(enc, io, &g, &k, coutp, tiles_n, (coutp / bm) * tiles_n);
         }
         let (tm, tn, rm, rn, bk) = tile_config(g.cout);
         let (bm, bn) = (tm * rm, tn * rn);
-        let n_pix = g.ho * g.wo;
         let tiles_n = n_pix.div_ceil(bn);
-        let tiles = g.cout.div_ceil(bm) * tiles_n;
-        let k = Kernel::new("conv2d.wgsl", "main")
-            .define("KH", g.kh as i64)
-            .define("KW", g.kw as i64)
-            .define("SH", self.stride.0 as i64)
-            .define("SW", self.stride.1 as i64)
+        let k = base("conv2d.wgsl")
             .define("TM", tm as i64)
             .define("TN", tn as i64)
             .define("RM", rm as i64)
             .define("RN", rn as i64)
             .define("BK", bk as i64);
-        let p = Params::new()
-            .u(g.cin)
-            .u(g.h)
-            .u(g.w)
-            .u(g.cout)
-            .u(g.ho)
-            .u(g.wo)
-            .u(self.pad.0)
-            .u(self.pad.1)
-            .u(n_pix)
-            .u(g.cin * g.kh * g.kw)
-            .u(tiles_n)
-            .u(tiles)
-            .u(self.act.code() as usize)
-            .f(self.act.alpha())
-            .u(self.bias as usize)
-            .u(self.residual as usize);
-        let bias = if self.bias {
-            io.inputs[2].buf
-        } else {
-            enc.dummy()
-        };
-        let res = if self.residual {
-            io.inputs[2 + self.bias as usize].buf
-        } else {
-            enc.dummy()
-        };
-        let mut wg = grid(tiles as u64)?;
-        wg[2] = g.n as u32;
-        enc.dispatch(
-            &k,
-            p.words(),
-            &[
-                io.inputs[0].buf,
-                io.inputs[1].buf,
-                bias,
-                res,
-                io.outputs[0].buf,
-            ],
-            wg,
-        )
+        let k_total = g.cin * g.kh * g.kw;
+        let tiles = g.cout.div_ceil(bm) * tiles_n;
+        self.dispatch(enc, io, &g, &k, k_total, tiles_n, tiles)
     }
 }
 
@@ -285,20 +257,20 @@ fn sg_tile(cout: usize) -> (usize, usize) {
 const SG_NT: usize = 64;
 
 impl Conv2d {
-    /// The subgroup-broadcast kernel; weights packed by `gpu_constant_layout`.
-    fn gpu_subgroup(&self, enc: &mut Encoder<'_>, io: &GpuIo, g: &Geo) -> Result<()> {
-        let (bm, rn) = sg_tile(g.cout);
-        let coutp = g.cout.div_ceil(bm) * bm;
-        let n_pix = g.ho * g.wo;
-        let tiles_n = n_pix.div_ceil(SG_NT * rn);
-        let tiles = (coutp / bm) * tiles_n;
-        let k = Kernel::new("conv2d_sg.wgsl", "main")
-            .define("KH", g.kh as i64)
-            .define("KW", g.kw as i64)
-            .define("SH", self.stride.0 as i64)
-            .define("SW", self.stride.1 as i64)
-            .define("BQ", (bm / 4) as i64)
-            .define("RN", rn as i64);
+    /// One dispatch of either kernel family: both take the same Params (`extra` is K for the
+    /// tiled kernel, the padded Cout of the packed weights for the subgroup kernel) and the
+    /// same bindings (x, weights, bias, residual, y).
+    #[allow(clippy::too_many_arguments)]
+    fn dispatch(
+        &self,
+        enc: &mut Encoder<'_>,
+        io: &GpuIo,
+        g: &Geo,
+        k: &Kernel,
+        extra: usize,
+        tiles_n: usize,
+        tiles: usize,
+    ) -> Result<()> {
         let p = Params::new()
             .u(g.cin)
             .u(g.h)
@@ -308,10 +280,10 @@ impl Conv2d {
             .u(g.wo)
             .u(self.pad.0)
             .u(self.pad.1)
-            .u(n_pix)
+            .u(g.ho * g.wo)
+            .u(extra)
             .u(tiles_n)
             .u(tiles)
-            .u(coutp)
             .u(self.act.code() as usize)
             .f(self.act.alpha())
             .u(self.bias as usize)
@@ -328,18 +300,14 @@ impl Conv2d {
         };
         let mut wg = grid(tiles as u64)?;
         wg[2] = g.n as u32;
-        enc.dispatch(
-            &k,
-            p.words(),
-            &[
-                io.inputs[0].buf,
-                io.inputs[1].buf,
-                bias,
-                res,
-                io.outputs[0].buf,
-            ],
-            wg,
-        )
+        let bindings = [
+            io.inputs[0].buf,
+            io.inputs[1].buf,
+            bias,
+            res,
+            io.outputs[0].buf,
+        ];
+        enc.dispatch(k, p.words(), &bindings, wg)
     }
 }
 
