@@ -210,12 +210,6 @@ impl Region {
     }
 }
 
-/// Whether the backend is a GPU backend on a software Vulkan adapter (lavapipe and other
-/// `DeviceType::Cpu` devices).
-pub fn is_software_gpu(backend: &Backend) -> bool {
-    backend.is_software_gpu()
-}
-
 /// The network's region and why: `--full`, `--size`, else by device kind (see the module
 /// docs).
 pub fn choose_region(
@@ -241,7 +235,7 @@ pub fn choose_region(
         ));
     }
     match backend {
-        Backend::Gpu(g) if is_software_gpu(backend) => {
+        Backend::Gpu(g) if backend.is_software_gpu() => {
             let (w, h) = SOFTWARE_CROP;
             let r = Region::centred(w, h, fw, fh);
             Ok((

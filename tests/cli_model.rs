@@ -88,25 +88,35 @@ fn run_tensors_on_the_case2_reference_file() {
     assert!(d.rel_l2 <= 1e-5 && d.max_abs <= 1e-3, "{d}");
 }
 
+/// `bicmp run-tensors` on the cpu backend that must fail: the exit status is non-zero and
+/// stderr is one `error:` line, which is returned.
+fn run_tensors_error(weights: &Path, input: &Path, output: &Path) -> String {
+    let (code, _, err) = bicmp(&[
+        "run-tensors",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ]);
+    assert_ne!(code, 0, "{err}");
+    one_error_line(&err).to_string()
+}
+
 #[test]
 fn run_tensors_bad_inputs() {
     let w = seeded_weights();
     let d = tmp("rt-bad");
     let out = d.join("out.safetensors");
     // A missing weights file says where the official checkpoint comes from.
-    let (code, _, err) = bicmp(&[
-        "run-tensors",
-        "--weights",
-        "/nonexistent/w.safetensors",
-        "--input",
-        "x",
-        "--output",
-        "y",
-        "--backend",
-        "cpu",
-    ]);
-    let line = one_error_line(&err);
-    assert_ne!(code, 0);
+    let line = run_tensors_error(
+        Path::new("/nonexistent/w.safetensors"),
+        Path::new("x"),
+        Path::new("y"),
+    );
     assert!(
         line.contains("/nonexistent/w.safetensors")
             && line.contains("drive.google.com")
@@ -121,19 +131,7 @@ fn run_tensors_bad_inputs() {
     );
     let inp = d.join("partial.safetensors");
     write_safetensors(&inp, &t).unwrap();
-    let (code, _, err) = bicmp(&[
-        "run-tensors",
-        "--weights",
-        w.to_str().unwrap(),
-        "--input",
-        inp.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--backend",
-        "cpu",
-    ]);
-    let line = one_error_line(&err);
-    assert_ne!(code, 0);
+    let line = run_tensors_error(&w, &inp, &out);
     assert!(
         line.contains("partial.safetensors") && line.contains("input.event_stack"),
         "{line}"
@@ -148,19 +146,7 @@ fn run_tensors_bad_inputs() {
         RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 5, 64, 64])),
     );
     write_safetensors(&inp, &t).unwrap();
-    let (code, _, err) = bicmp(&[
-        "run-tensors",
-        "--weights",
-        w.to_str().unwrap(),
-        "--input",
-        inp.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--backend",
-        "cpu",
-    ]);
-    let line = one_error_line(&err);
-    assert_ne!(code, 0);
+    let line = run_tensors_error(&w, &inp, &out);
     assert!(
         line.contains("event stack") && line.contains("same size"),
         "{line}"
@@ -180,38 +166,14 @@ fn run_tensors_bad_inputs() {
         RawTensor::from_f32(&bicmp::Tensor::zeros(&[1, 5, 16, 64])),
     );
     write_safetensors(&inp, &s).unwrap();
-    let (code, _, err) = bicmp(&[
-        "run-tensors",
-        "--weights",
-        w.to_str().unwrap(),
-        "--input",
-        inp.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--backend",
-        "cpu",
-    ]);
-    let line = one_error_line(&err);
-    assert_ne!(code, 0);
+    let line = run_tensors_error(&w, &inp, &out);
     assert!(
         line.contains("16x64") && line.contains("at least 32"),
         "{line}"
     );
     // A corrupt input file.
     std::fs::write(&inp, b"not a safetensors file").unwrap();
-    let (code, _, err) = bicmp(&[
-        "run-tensors",
-        "--weights",
-        w.to_str().unwrap(),
-        "--input",
-        inp.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--backend",
-        "cpu",
-    ]);
-    let line = one_error_line(&err);
-    assert_ne!(code, 0);
+    let line = run_tensors_error(&w, &inp, &out);
     assert!(line.contains("partial.safetensors"), "{line}");
     // Weights missing keys list them.
     let mut wt = BTreeMap::new();
@@ -221,19 +183,7 @@ fn run_tensors_bad_inputs() {
     );
     let wp = d.join("few.safetensors");
     write_safetensors(&wp, &wt).unwrap();
-    let (code, _, err) = bicmp(&[
-        "run-tensors",
-        "--weights",
-        wp.to_str().unwrap(),
-        "--input",
-        inp.to_str().unwrap(),
-        "--output",
-        out.to_str().unwrap(),
-        "--backend",
-        "cpu",
-    ]);
-    let line = one_error_line(&err);
-    assert_ne!(code, 0);
+    let line = run_tensors_error(&wp, &inp, &out);
     assert!(
         line.contains("few.safetensors")
             && line.contains("missing")

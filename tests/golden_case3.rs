@@ -20,8 +20,7 @@ use bicmp::Tensor;
 use common::data;
 
 fn sha_f32(t: &Tensor) -> String {
-    let bytes: Vec<u8> = t.data.iter().flat_map(|v| v.to_le_bytes()).collect();
-    common::sha_bytes(&bytes)
+    common::sha_bytes(&common::f32_bytes(&t.data))
 }
 
 /// The network's three inputs, from case 1's event file and case 3's BGR image.
