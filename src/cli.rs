@@ -59,6 +59,9 @@ pub fn run_tensors(a: &RunTensorsArgs) -> Result<()> {
     };
     pipeline::input_size(&inputs).map_err(|e| e.context(a.input.display()))?;
     let backend = Backend::from_name(&a.backend)?;
+    if let Some(n) = backend.software_notice() {
+        eprintln!("{n}");
+    }
     let mut s = Session::new(
         backend,
         weights,
