@@ -10,7 +10,17 @@
 // Geometry, parameters, bindings and epilogue: conv_io.wgsl.
 //!include conv_io.wgsl
 
+// W4 = 1 (set by the op, with W1 = 1 - W4): the weight tile is loaded as whole vec4s of 4
+// consecutive output channels (16-byte loads; the packed rows are padded with zeros to Coutp,
+// a multiple of 8), else as scalars. Exactly one binding and one load loop is generated.
+const W4: u32 = 0u;
+const W1: u32 = 1u;
+//!for u in 0..W4
+@group(0) @binding(2) var<storage, read> Wp: array<vec4<f32>>;
+//!end
+//!for u in 0..W1
 @group(0) @binding(2) var<storage, read> Wp: array<f32>;
+//!end
 
 const TM: u32 = 4u;
 const TN: u32 = 64u;
@@ -92,6 +102,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
         for (var ci0 = 0u; ci0 < P.cin; ci0 += BK) {
             // Weights: As[kk][mm] = Wp[(tap, ci0 + kk), m0 + mm] (consecutive invocations
             // read consecutive output channels).
+//!for u in 0..W1
             for (var i = lid; i < BK * BM; i += NT) {
                 let mm = i % BM;
                 let kk = i / BM;
@@ -103,6 +114,20 @@ fn main(@builtin(local_invocation_index) lid: u32,
                 }
                 As[(kk * BM + mm) / 4u][mm % 4u] = v;
             }
+//!end
+//!for u in 0..W4
+            for (var i = lid; i < BK * BM / 4u; i += NT) {
+                let mq = i % (BM / 4u);
+                let kk = i / (BM / 4u);
+                let m = m0 + 4u * mq;
+                let ci = ci0 + kk;
+                var v = vec4<f32>(0.0);
+                if (m < P.coutp && ci < P.cin) {
+                    v = Wp[((wk + ci) * P.coutp + m) / 4u];
+                }
+                As[kk * (BM / 4u) + mq] = v;
+            }
+//!end
             // Input: Bs[kk][nn] = X[ci0 + kk, voxel of column nn shifted by the tap].
 //!for c in 0..CPT
             for (var j = 0u; j < RPC; j++) {

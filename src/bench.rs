@@ -148,8 +148,11 @@ pub struct ModelBench {
     pub constant_bytes: u64,
     pub gmac: f64,
     pub dispatches: usize,
+    /// GPU: distinct convolution shapes, and how many a tuning cache's entry served.
+    pub conv_shapes: (usize, usize),
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn run_model(
     backend: &Backend,
     weights: &crate::weights::Weights,
@@ -157,6 +160,7 @@ pub fn run_model(
     w: usize,
     reps: usize,
     policy: crate::gpu::KernelPolicy,
+    tuning: Option<std::sync::Arc<crate::tune::TuneTable>>,
     profile_nodes: Option<&std::path::Path>,
 ) -> Result<ModelBench> {
     use crate::model::{Inputs, Model, ModelOptions, Runner};
@@ -169,6 +173,7 @@ pub fn run_model(
     let gmac = model.graph.macs() as f64 / 1e9;
     let opts = CompileOptions {
         kernels: policy,
+        tuning,
         ..Default::default()
     };
     let mut runner = Runner::with_options(backend, model, opts)?;
@@ -247,6 +252,7 @@ pub fn run_model(
         constant_bytes: st.constant_bytes,
         gmac,
         dispatches: st.dispatches,
+        conv_shapes: (st.conv_shapes, st.conv_shapes_tuned),
     })
 }
 
@@ -276,6 +282,8 @@ impl ModelBench {
             "live_peak_bytes": self.live_peak_bytes,
             "constant_bytes": self.constant_bytes,
             "dispatches": self.dispatches,
+            "conv_shapes": self.conv_shapes.0,
+            "conv_shapes_tuned": self.conv_shapes.1,
             "gmac": self.gmac,
             "gflops": 2.0 * self.gmac / self.median(),
             "compile_s": self.compile_s,
@@ -317,6 +325,12 @@ impl ModelBench {
             fmt_bytes(self.constant_bytes),
             self.dispatches
         );
+        if self.conv_shapes.0 > 0 {
+            println!(
+                "  convolutions: {} distinct shapes, {} tuned (from the tuning cache)",
+                self.conv_shapes.0, self.conv_shapes.1
+            );
+        }
         let total: f64 = self.stages.iter().map(|s| s.1).sum();
         println!("  per stage (one profiled run, {:.3} s in total):", total);
         for (name, s, macs) in &self.stages {
@@ -344,6 +358,7 @@ pub fn plan_model(
     w: usize,
     top: usize,
     policy: crate::gpu::KernelPolicy,
+    tuning: Option<std::sync::Arc<crate::tune::TuneTable>>,
 ) -> Result<()> {
     use crate::gpu::fmt_bytes;
     use crate::graph::plan::{lifetimes, live_peak, Owner};
@@ -359,9 +374,16 @@ pub fn plan_model(
         Backend::Gpu(gpu) => {
             let opts = CompileOptions {
                 kernels: policy,
+                tuning,
                 ..Default::default()
             };
             let r = plan_report(gpu, g, &opts)?;
+            let convs = crate::graph::record::conv_shapes(gpu, g, &opts)?;
+            println!(
+                "  convolutions: {} distinct shapes, {} tuned (from the tuning cache)",
+                convs.len(),
+                convs.iter().filter(|c| c.1).count()
+            );
             println!(
                 "  activations: plan {} (live peak {}: plan / live peak {:.2}x), {} values",
                 fmt_bytes(r.plan_bytes),

@@ -46,9 +46,90 @@ pub struct BackendArg {
     /// yet).
     #[arg(long, default_value = "f32", value_parser = ["f32", "f16"])]
     pub precision: String,
+    #[command(flatten)]
+    pub tune: TuneCacheArg,
+}
+
+/// The environment variable naming a `bicmp tune` cache file (read here, at the edge).
+pub const TUNE_CACHE_ENV: &str = "BICMP_TUNE_CACHE";
+
+/// Which `bicmp tune` cache the gpu backend compiles with, shared by every computing command.
+#[derive(Args, Clone, Debug, Default)]
+pub struct TuneCacheArg {
+    /// The `bicmp tune` cache to compile with (default: $BICMP_TUNE_CACHE, else the adapter's
+    /// file in $XDG_CACHE_HOME/bicmp/ or ~/.cache/bicmp/). A corrupt, stale or foreign cache
+    /// is ignored with a notice.
+    #[arg(long, value_name = "FILE")]
+    pub tune_cache: Option<PathBuf>,
+    /// Ignore any tuning cache: the adapter class's default configurations.
+    #[arg(long, conflicts_with = "tune_cache")]
+    pub no_tune_cache: bool,
+}
+
+/// The user's cache folder for bicmp: `$XDG_CACHE_HOME/bicmp` (an absolute path), else
+/// `$HOME/.cache/bicmp`.
+pub fn cache_dir() -> Option<PathBuf> {
+    let var = |k: &str| {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    match var("XDG_CACHE_HOME").filter(|p| p.is_absolute()) {
+        Some(p) => Some(p.join("bicmp")),
+        None => var("HOME").map(|h| h.join(".cache").join("bicmp")),
+    }
+}
+
+impl TuneCacheArg {
+    /// The cache file for `gpu`: `--tune-cache`, else `$BICMP_TUNE_CACHE`, else the adapter's
+    /// file in [`cache_dir`]; `None` where no folder is known.
+    pub fn path(&self, gpu: &crate::gpu::Gpu) -> Option<PathBuf> {
+        if let Some(p) = &self.tune_cache {
+            return Some(p.clone());
+        }
+        if let Some(p) = std::env::var_os(TUNE_CACHE_ENV).filter(|v| !v.is_empty()) {
+            return Some(PathBuf::from(p));
+        }
+        cache_dir().map(|d| d.join(crate::tune::file_name(gpu)))
+    }
+
+    /// What the cache for `gpu` is (in use, absent, disabled or ignored and why).
+    pub fn status(&self, gpu: &crate::gpu::Gpu) -> crate::tune::TuneStatus {
+        if self.no_tune_cache {
+            return crate::tune::TuneStatus::Disabled;
+        }
+        match self.path(gpu) {
+            Some(p) => crate::tune::load_for(gpu, &p),
+            None => crate::tune::TuneStatus::Ignored(
+                "notice: no tuning cache folder (neither XDG_CACHE_HOME nor HOME is set)".into(),
+            ),
+        }
+    }
+
+    /// The table to compile with on `backend` (none on the cpu backend); an ignored cache's
+    /// one-line notice goes to stderr.
+    pub fn load(&self, backend: &Backend) -> Option<Arc<crate::tune::TuneTable>> {
+        let Backend::Gpu(g) = backend else {
+            return None;
+        };
+        let st = self.status(g);
+        if let Some(n) = st.notice() {
+            eprintln!("{n}");
+        }
+        st.table()
+    }
 }
 
 impl BackendArg {
+    /// The compile options of `--kernels`, `--precision` and the tuning cache on `backend`.
+    pub fn compile_options(&self, backend: &Backend) -> Result<crate::graph::CompileOptions> {
+        Ok(crate::graph::CompileOptions {
+            kernels: self.policy()?,
+            tuning: self.tune.load(backend),
+            ..Default::default()
+        })
+    }
+
     /// The backend, checked against the kernel policy (see [`check_policy`]).
     pub fn get(&self) -> Result<Backend> {
         Ok(self.get_with_reason()?.0)
@@ -272,6 +353,7 @@ pub fn run_tensors(a: &RunTensorsArgs) -> Result<()> {
     if let Some(n) = backend.software_notice() {
         eprintln!("{n}");
     }
+    let compile = a.backend.compile_options(&backend)?;
     let mut net = Network::new(
         backend,
         Arc::new(weights),
@@ -279,10 +361,7 @@ pub fn run_tensors(a: &RunTensorsArgs) -> Result<()> {
             predictions: true,
             dump: a.dump,
         },
-        crate::graph::CompileOptions {
-            kernels: a.backend.policy()?,
-            ..Default::default()
-        },
+        compile,
     );
     let t = std::time::Instant::now();
     let (out, notice) = net.run_any_size(&inputs)?;
@@ -410,7 +489,7 @@ pub fn infer(a: &InferArgs) -> Result<()> {
         eprintln!("{n}");
     }
     let mut cfg = PipelineConfig::new(backend, Arc::new(weights));
-    cfg.compile.kernels = a.backend.policy()?;
+    cfg.compile = a.backend.compile_options(&cfg.backend)?;
     let mut pipe = Pipeline::new(cfg, source)?;
     if let Some(n) = pipe.region().padding_notice() {
         eprintln!("{n}");

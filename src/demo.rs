@@ -570,6 +570,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let mut cfg = PipelineConfig::new(backend.clone(), Arc::new(weights));
     cfg.size = size;
     cfg.compile.kernels = policy;
+    cfg.compile.tuning = a.backend.tune.load(&cfg.backend);
     cfg.readback = Readback {
         warped_frame: true,
         inputs: true,

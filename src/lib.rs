@@ -26,6 +26,7 @@ pub mod pipeline;
 mod python;
 pub mod sequence;
 pub mod tensor;
+pub mod tune;
 pub mod weights;
 
 pub use error::{Error, Result};

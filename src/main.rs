@@ -23,8 +23,12 @@ enum Cmd {
     /// Frames: warp a left frame into the left event camera.
     #[command(subcommand)]
     Frame(bicmp::io::frame_cli::FrameCmd),
-    /// List the GPU adapters, the one bicmp would use, and its limits and features.
-    Info,
+    /// List the GPU adapters, the one bicmp would use, its limits and features, its class and
+    /// default convolution configurations, and the tuning cache in use.
+    Info(bicmp::cli::TuneCacheArg),
+    /// Time every candidate configuration of the network's convolution shapes on this GPU and
+    /// write the tuning cache that compilation then uses (see README "Tuning").
+    Tune(TuneArgs),
     /// Benchmarks (GFLOP/s, GB/s) with the device named.
     Bench(BenchArgs),
     /// Metrics of predicted disparity PNGs against DSEC ground truth.
@@ -38,6 +42,36 @@ enum Cmd {
     Sequence(bicmp::sequence::SequenceArgs),
     /// The whole pipeline on the bundled DSEC-style sample, outputs and metrics in a folder.
     Demo(bicmp::demo::DemoArgs),
+}
+
+#[derive(Args)]
+struct TuneArgs {
+    /// The input size (WxH) whose convolution shapes are tuned: 640x480 is the network's 480
+    /// rows by 640 columns.
+    #[arg(long, default_value = "640x480", value_name = "WxH")]
+    size: String,
+    /// Weights file the graph is built with (default: the seeded weights, as `bench model`;
+    /// timings don't depend on values).
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
+    /// Kernel families to time: auto (both where the adapter serves the subgroup kernels),
+    /// portable or subgroup.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "portable", "subgroup"])]
+    kernels: String,
+    /// Timed repetitions per candidate (the median is kept), after one warm-up.
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Only the shapes whose key contains this (e.g. `convt`, `co64 `, `k1x7x7`).
+    #[arg(long)]
+    filter: Option<String>,
+    /// At most this many shapes (the first in graph order).
+    #[arg(long, value_name = "N")]
+    max_shapes: Option<usize>,
+    /// The cache file to write (default: as `--tune-cache` of the other commands: the adapter's
+    /// file in the user's cache folder, or $BICMP_TUNE_CACHE). Entries of a valid cache
+    /// already there are kept unless re-measured.
+    #[arg(long, value_name = "FILE")]
+    cache: Option<std::path::PathBuf>,
 }
 
 #[derive(Args)]
@@ -97,16 +131,21 @@ struct BenchArgs {
     /// guard words; the error and its bound are printed, out-of-bound cases fail).
     #[arg(long)]
     check: bool,
+    #[command(flatten)]
+    tune: bicmp::cli::TuneCacheArg,
 }
 
-fn info() -> bicmp::Result<()> {
+fn info(t: &bicmp::cli::TuneCacheArg) -> bicmp::Result<()> {
     let all = bicmp::gpu::list_adapters();
     println!("adapters found: {}", all.len());
     for a in &all {
         println!("  - {}", bicmp::gpu::describe(a));
     }
     match bicmp::gpu::Gpu::shared() {
-        Ok(g) => print!("{}", g.report()),
+        Ok(g) => {
+            print!("{}", g.report());
+            println!("  tuning cache:               {}", t.status(&g).describe());
+        }
         Err(e) => println!("no GPU backend: {e}"),
     }
     println!("cpu backend: {} threads", rayon::current_num_threads());
@@ -164,6 +203,72 @@ fn write_json(j: &std::path::Path, mut runs: Vec<serde_json::Value>) -> bicmp::R
     Ok(())
 }
 
+fn tune(a: TuneArgs) -> bicmp::Result<()> {
+    let (w, h) = a
+        .size
+        .split_once(['x', 'X'])
+        .and_then(|(w, h)| {
+            Some((
+                w.trim().parse::<usize>().ok()?,
+                h.trim().parse::<usize>().ok()?,
+            ))
+        })
+        .ok_or_else(|| bicmp::err!("--size {}: expected WxH, e.g. 64x48", a.size))?;
+    for (side, v) in [("width", w), ("height", h)] {
+        bicmp::limits::parse_side(&v.to_string())
+            .map_err(|e| bicmp::err!("--size {}: {side} {e}", a.size))?;
+    }
+    let family: bicmp::gpu::KernelFamily = a.kernels.parse()?;
+    let gpu = bicmp::gpu::Gpu::shared()?;
+    let cache_arg = bicmp::cli::TuneCacheArg {
+        tune_cache: a.cache.clone(),
+        no_tune_cache: false,
+    };
+    let path = cache_arg.path(&gpu).ok_or_else(|| {
+        bicmp::err!("no cache folder (neither XDG_CACHE_HOME nor HOME is set): pass --cache FILE")
+    })?;
+    bicmp::io::staged::check_output_path(&path)?;
+    let weights = match &a.weights {
+        Some(p) => bicmp::weights::Weights::load(p)?,
+        None => bicmp::weights::Weights::seeded(),
+    };
+    let opts = bicmp::tune::TuneOptions {
+        height: h,
+        width: w,
+        family,
+        reps: a.reps,
+        filter: a.filter.clone(),
+        max_shapes: a.max_shapes,
+    };
+    let mut table = bicmp::tune::tune(&gpu, &weights, &opts, &mut |l| println!("{l}"))?;
+    let measured = table.len();
+    // Keep what a valid cache already holds for other shapes (other sizes, other filters).
+    let old = bicmp::tune::load_for(&gpu, &path);
+    if let Some(n) = old.notice() {
+        eprintln!("{n}");
+    }
+    let mut kept = 0;
+    if let Some(old) = old.table() {
+        for (k, e) in &old.entries {
+            if !table.entries.contains_key(k) {
+                table.entries.insert(k.clone(), *e);
+                kept += 1;
+            }
+        }
+    }
+    table.save(&path)?;
+    println!(
+        "wrote {} ({measured} entries measured now{})",
+        path.display(),
+        if kept > 0 {
+            format!(", {kept} kept from the cache there")
+        } else {
+            String::new()
+        }
+    );
+    Ok(())
+}
+
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
     let policy = bicmp::cli::parse_policy(&a.kernels, &a.precision)?;
     let mut backends = Vec::new();
@@ -196,7 +301,7 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
         };
         for b in &backends {
             if a.plan_only {
-                bicmp::bench::plan_model(b, &w, a.height, a.width, 4, policy)?;
+                bicmp::bench::plan_model(b, &w, a.height, a.width, 4, policy, a.tune.load(b))?;
             } else {
                 let nodes = std::env::var_os("BICMP_PROFILE_NODES").map(std::path::PathBuf::from);
                 let r = bicmp::bench::run_model(
@@ -206,6 +311,7 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
                     a.width,
                     a.reps,
                     policy,
+                    a.tune.load(b),
                     nodes.as_deref(),
                 )?;
                 r.print();
@@ -271,7 +377,8 @@ fn run(cli: Cli) -> bicmp::Result<()> {
     match cli.cmd {
         Cmd::Events(c) => bicmp::events::cli::run(c),
         Cmd::Frame(c) => bicmp::io::frame_cli::run(c),
-        Cmd::Info => info(),
+        Cmd::Info(t) => info(&t),
+        Cmd::Tune(a) => tune(a),
         Cmd::Bench(a) => bench(a),
         Cmd::Eval(args) => bicmp::eval::cli::run(&args),
         Cmd::Weights(a) => bicmp::weights::cli::run(a),

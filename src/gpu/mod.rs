@@ -11,7 +11,7 @@ pub mod policy;
 pub mod shaders;
 pub mod softfloat;
 
-pub use policy::{KernelFamily, KernelPolicy, Kernels, Precision};
+pub use policy::{AdapterClass, KernelFamily, KernelPolicy, Kernels, Precision};
 pub use shaders::EntryLayout;
 
 use crate::error::Result;

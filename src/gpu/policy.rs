@@ -9,7 +9,7 @@ use crate::error::Result;
 
 /// Which kernels the ops that have two implementations use (today the convolution family:
 /// `conv.wgsl`, portable, and `conv_sg.wgsl`, subgroup broadcasts; both give the same bits).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum KernelFamily {
     /// The subgroup kernels where the adapter serves them (see [`Gpu::auto_family`]), else
     /// the portable ones.
@@ -129,14 +129,99 @@ impl Kernels {
     }
 }
 
+/// What kind of adapter a program runs on, from wgpu's `AdapterInfo` (device type, vendor
+/// id, name): the convolution configurations' defaults are chosen per class
+/// (`ops::conv::ConvConfig::default_for`) and `bicmp tune` refines them per shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum AdapterClass {
+    /// A CPU rasteriser (lavapipe/llvmpipe, SwiftShader, WARP): where the defaults were
+    /// measured (subgroup kernels; tiles that minimise loads, which it executes lane by lane).
+    Software,
+    DiscreteNvidia,
+    DiscreteAmd,
+    /// Another discrete GPU (e.g. Intel Arc).
+    DiscreteOther,
+    /// An Intel integrated GPU.
+    IntegratedIntel,
+    /// Apple silicon (Metal).
+    Apple,
+    /// Any other integrated, virtual or unknown GPU (AMD APUs, mobile GPUs).
+    IntegratedOther,
+}
+
+/// PCI vendor ids of `AdapterInfo::vendor`.
+const VENDOR_NVIDIA: u32 = 0x10de;
+const VENDOR_AMD: u32 = 0x1002;
+const VENDOR_AMD_ALT: u32 = 0x1022;
+const VENDOR_INTEL: u32 = 0x8086;
+const VENDOR_APPLE: u32 = 0x106b;
+
+impl AdapterClass {
+    pub fn of(info: &wgpu::AdapterInfo) -> AdapterClass {
+        use wgpu::DeviceType as D;
+        let name = info.name.to_lowercase();
+        let software = [
+            "llvmpipe",
+            "lavapipe",
+            "swiftshader",
+            "microsoft basic render",
+        ];
+        if info.device_type == D::Cpu || software.iter().any(|s| name.contains(s)) {
+            return AdapterClass::Software;
+        }
+        if info.vendor == VENDOR_APPLE || name.starts_with("apple") {
+            return AdapterClass::Apple;
+        }
+        match (info.device_type, info.vendor) {
+            (D::DiscreteGpu, VENDOR_NVIDIA) => AdapterClass::DiscreteNvidia,
+            (D::DiscreteGpu, VENDOR_AMD | VENDOR_AMD_ALT) => AdapterClass::DiscreteAmd,
+            (D::DiscreteGpu, _) => AdapterClass::DiscreteOther,
+            (_, VENDOR_INTEL) => AdapterClass::IntegratedIntel,
+            _ => AdapterClass::IntegratedOther,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            AdapterClass::Software => "software (CPU rasteriser)",
+            AdapterClass::DiscreteNvidia => "discrete NVIDIA",
+            AdapterClass::DiscreteAmd => "discrete AMD",
+            AdapterClass::DiscreteOther => "discrete GPU",
+            AdapterClass::IntegratedIntel => "integrated Intel",
+            AdapterClass::Apple => "Apple GPU",
+            AdapterClass::IntegratedOther => "integrated/other GPU",
+        }
+    }
+
+    /// Whether `--kernels auto` takes the subgroup kernels (where the adapter's subgroups
+    /// serve them) by default. Only on software adapters: the subgroup kernel is built for a
+    /// device that executes loads lane by lane; on GPUs the workgroup-memory tiled implicit
+    /// GEMM is the standard, and `bicmp tune` picks subgroup kernels per shape where they win.
+    pub fn auto_subgroup(self) -> bool {
+        self == AdapterClass::Software
+    }
+
+    pub fn is_discrete(self) -> bool {
+        matches!(
+            self,
+            AdapterClass::DiscreteNvidia | AdapterClass::DiscreteAmd | AdapterClass::DiscreteOther
+        )
+    }
+}
+
 /// Smallest subgroup the subgroup kernels serve (they broadcast up to 8 vec4s from the
-/// first lanes; narrower tiles are chosen down to 4 lanes, see `ops::conv::Tile::choose`).
+/// first lanes; narrower tiles are chosen down to 4 lanes, see `ops::conv::ConvConfig::default_for`).
 pub const MIN_SUBGROUP_LANES: u32 = 4;
 /// Largest subgroup they were validated at (lavapipe emulates 4..64; the kernels make no
 /// assumption above the minimum).
 pub const MAX_SUBGROUP_LANES: u32 = 128;
 
 impl Gpu {
+    /// The adapter's class (see [`AdapterClass`]).
+    pub fn class(&self) -> AdapterClass {
+        AdapterClass::of(&self.info)
+    }
+
     /// The adapter's subgroup sizes `(min, max)`, or `None` without the SUBGROUP feature.
     pub fn subgroup_sizes(&self) -> Option<(u32, u32)> {
         self.features
@@ -160,7 +245,15 @@ impl Gpu {
 
     /// What `--kernels auto` picks on this adapter, and why.
     pub fn auto_family(&self) -> (KernelFamily, String) {
+        let class = self.class();
         match (self.subgroup_support(), self.subgroup_sizes()) {
+            (Ok(_), Some((min, max))) if !class.auto_subgroup() => (
+                KernelFamily::Portable,
+                format!(
+                    "a {} adapter: workgroup-memory tiles by default although it has subgroups of {min}..{max} lanes; a `bicmp tune` cache may pick subgroup kernels per shape",
+                    class.name()
+                ),
+            ),
             (Ok(_), Some((min, max))) => (
                 KernelFamily::Subgroup,
                 format!("the adapter has subgroups of {min}..{max} lanes"),
@@ -188,6 +281,7 @@ impl Gpu {
         }
         let subgroup_lanes = match p.family {
             KernelFamily::Portable => None,
+            KernelFamily::Auto if !self.class().auto_subgroup() => None,
             KernelFamily::Auto => self.subgroup_support().ok(),
             KernelFamily::Subgroup => match self.subgroup_support() {
                 Ok(l) => Some(l),
@@ -208,10 +302,37 @@ impl Gpu {
         } else {
             "no SHADER_F16"
         };
-        format!(
+        let mut s = format!(
             "  --kernels auto picks:       {} ({why})\n  --precision f16:            {f16}\n",
             fam.name()
-        )
+        );
+        let class = self.class();
+        s.push_str(&format!(
+            "  adapter class:              {} (vendor {:04x}, {:?})\n",
+            class.name(),
+            self.info.vendor,
+            self.info.device_type
+        ));
+        // The default convolution configuration per output-channel band, under auto.
+        if let Ok(k) = self.kernels(&KernelPolicy::default()) {
+            s.push_str("  conv defaults (auto):      ");
+            for (i, cout) in [8usize, 16, 32, 64, 128].into_iter().enumerate() {
+                let c = crate::ops::conv::ConvConfig::default_for(class, k, cout);
+                let lead = if i == 0 {
+                    ""
+                } else {
+                    "                             "
+                };
+                s.push_str(&format!(
+                    "{lead}{:>3} channels: {} ({} accumulators, {} invocations)\n",
+                    cout,
+                    c.name(),
+                    c.accumulators(),
+                    c.invocations()
+                ));
+            }
+        }
+        s
     }
 }
 

@@ -50,6 +50,10 @@ pub struct GpuStats {
     pub buffers: usize,
     pub dispatches: usize,
     pub pipelines: usize,
+    /// Distinct convolution shapes dispatched, and how many of them a tuned configuration
+    /// (`CompileOptions::tuning`) served.
+    pub conv_shapes: usize,
+    pub conv_shapes_tuned: usize,
 }
 
 /// A value's range of a buffer. `size == None`: the whole buffer (constants, the dummy).
@@ -139,6 +143,7 @@ impl GpuProgram {
         let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
         let nv = lt.intervals.len();
         let rec = record(&gpu, g, &lt, opts, true)?;
+        let convs = super::record::distinct_convs(&rec.convs);
         let conflicts = conflicts(g, &lt, &rec.pending)?;
         let (mp, _) = memory_plan(&gpu.limits, g, &lt, &conflicts, opts)?;
         // 2. Buffers: arenas, then constants, then the dummy; a view per handle.
@@ -250,6 +255,8 @@ impl GpuProgram {
             buffers: buffers.len(),
             dispatches: steps.len(),
             pipelines: gpu.pipeline_count(),
+            conv_shapes: convs.len(),
+            conv_shapes_tuned: convs.iter().filter(|c| c.1).count(),
         };
         Ok(GpuProgram {
             gpu,

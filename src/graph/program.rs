@@ -25,6 +25,10 @@ pub struct CompileOptions {
     /// GPU only: the kernel family and precision (resolved on the adapter when compiling; a
     /// policy it cannot run is an error). The CPU backend ignores it.
     pub kernels: crate::gpu::KernelPolicy,
+    /// GPU only: measured convolution configurations for this adapter (`bicmp tune`'s cache,
+    /// loaded at the CLI edge by [`crate::tune::load_for`]); `None`: the adapter class's
+    /// defaults. Entries that the adapter or the policy cannot run are not used.
+    pub tuning: Option<Arc<crate::tune::TuneTable>>,
 }
 
 impl Default for CompileOptions {
@@ -35,6 +39,7 @@ impl Default for CompileOptions {
             keep: Vec::new(),
             max_arena_bytes: None,
             kernels: Default::default(),
+            tuning: None,
         }
     }
 }
@@ -51,6 +56,9 @@ pub struct ProgramStats {
     pub constant_bytes: u64,
     pub dispatches: usize,
     pub pipelines: usize,
+    /// GPU: distinct convolution shapes, and how many a tuning cache's entry served.
+    pub conv_shapes: usize,
+    pub conv_shapes_tuned: usize,
 }
 
 enum Inner {
@@ -241,6 +249,8 @@ impl Program {
                 constant_bytes: self.graph.constant_bytes(),
                 dispatches: self.graph.nodes.len(),
                 pipelines: 0,
+                conv_shapes: 0,
+                conv_shapes_tuned: 0,
             },
             Inner::Gpu(p) => ProgramStats {
                 activation_bytes: p.stats.activation_bytes,
@@ -248,6 +258,8 @@ impl Program {
                 constant_bytes: p.stats.constant_bytes,
                 dispatches: p.stats.dispatches,
                 pipelines: p.stats.pipelines,
+                conv_shapes: p.stats.conv_shapes,
+                conv_shapes_tuned: p.stats.conv_shapes_tuned,
             },
         }
     }

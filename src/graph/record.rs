@@ -37,6 +37,11 @@ pub struct Encoder<'a> {
     /// Create the pipelines (false: only record bindings, for planning).
     pipelines: bool,
     kernels: Kernels,
+    /// The policy as given (the families a tuning cache may pick from depend on it).
+    policy: crate::gpu::KernelPolicy,
+    tuning: Option<&'a crate::tune::TuneTable>,
+    /// The convolution shapes recorded so far and whether a tuned configuration served each.
+    convs: &'a mut Vec<(String, bool)>,
     /// The node's inputs (values and constants): bound read-only or not at all.
     read_only: Vec<BufRef>,
 }
@@ -51,6 +56,19 @@ impl<'a> Encoder<'a> {
     /// The program's kernel policy resolved on this adapter ([`CompileOptions::kernels`]).
     pub fn kernels(&self) -> Kernels {
         self.kernels
+    }
+    /// The policy the program was compiled under ([`CompileOptions::kernels`]).
+    pub fn policy(&self) -> crate::gpu::KernelPolicy {
+        self.policy
+    }
+    /// The tuning cache the program is compiled with ([`CompileOptions::tuning`]).
+    pub fn tuning(&self) -> Option<&crate::tune::TuneTable> {
+        self.tuning
+    }
+    /// Record that a convolution of shape `key` was dispatched, with a tuned configuration
+    /// or the default (see [`super::gpu::GpuStats::conv_shapes`]).
+    pub fn note_conv(&mut self, key: String, tuned: bool) {
+        self.convs.push((key, tuned));
     }
     /// A small buffer to bind where a kernel's optional input is absent.
     pub fn dummy(&self) -> BufRef {
@@ -131,6 +149,8 @@ pub(super) struct Recorded {
     pub(super) constants: Vec<(wgpu::Buffer, usize)>,
     pub(super) constant_bytes: u64,
     pub(super) tensor_buf: Vec<Option<BufRef>>,
+    /// Every convolution dispatched: its shape key and whether a tuned configuration served it.
+    pub(super) convs: Vec<(String, bool)>,
 }
 
 /// Record every node's dispatches. With `build`, constants are uploaded and pipelines created;
@@ -205,6 +225,7 @@ pub(super) fn record(
     }
     let dummy = BufRef(nv + n_constants);
     let mut pending: Vec<PendingStep> = Vec::new();
+    let mut convs = Vec::new();
     for (ni, n) in g.nodes.iter().enumerate() {
         let outputs = n
             .outputs
@@ -248,6 +269,9 @@ pub(super) fn record(
             steps: &mut pending,
             pipelines: build,
             kernels,
+            policy: opts.kernels,
+            tuning: opts.tuning.as_deref(),
+            convs: &mut convs,
         };
         n.op.gpu(&mut enc, &io).map_err(|e| {
             if e.0.contains(&n.name) {
@@ -262,7 +286,32 @@ pub(super) fn record(
         constants,
         constant_bytes,
         tensor_buf,
+        convs,
     })
+}
+
+/// The distinct convolution shapes of `g` (keys of [`crate::ops::conv::ConvShape`]) as a
+/// program compiled with `opts` on `gpu` would dispatch them, each with whether a tuned
+/// configuration would serve it; nothing is built.
+pub fn conv_shapes(
+    gpu: &Arc<Gpu>,
+    g: &Graph,
+    opts: &CompileOptions,
+) -> Result<Vec<(String, bool)>> {
+    let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
+    let rec = record(gpu, g, &lt, opts, false)?;
+    Ok(distinct_convs(&rec.convs))
+}
+
+/// The distinct shapes of `convs`, in first-dispatch order.
+pub(super) fn distinct_convs(convs: &[(String, bool)]) -> Vec<(String, bool)> {
+    let mut out: Vec<(String, bool)> = Vec::new();
+    for c in convs {
+        if !out.iter().any(|o| o.0 == c.0) {
+            out.push(c.clone());
+        }
+    }
+    out
 }
 
 /// Pairs of values that one dispatch binds with different access (one read-only, one

@@ -275,6 +275,8 @@ pub fn test_gpu() -> Option<Backend> {
 pub struct CheckReport {
     pub name: String,
     pub diffs: Vec<(Diff, f64)>,
+    /// The GPU's outputs.
+    pub outputs: Vec<Tensor>,
 }
 
 impl CheckReport {
@@ -299,11 +301,26 @@ pub fn check_case_with(
     seed: u64,
     policy: KernelPolicy,
 ) -> Result<CheckReport> {
+    let opts = CompileOptions {
+        kernels: policy,
+        ..Default::default()
+    };
+    check_case_opts(case, gpu, seed, opts)
+}
+
+/// [`check_case`] with the GPU program compiled with `opts` (e.g. a tuning table that forces a
+/// configuration), every value in its own buffer with guard words.
+pub fn check_case_opts(
+    case: Case,
+    gpu: &Backend,
+    seed: u64,
+    opts: CompileOptions,
+) -> Result<CheckReport> {
     let (name, tol) = (case.label(), case.tol);
     let kind = format!(
         "{name} ({}, kernels {})",
         case.op.kind(),
-        policy.family.name()
+        opts.kernels.family.name()
     );
     let b = case.build(seed)?;
     let mut cpu = b.program(&Backend::Cpu, CompileOptions::default())?;
@@ -311,8 +328,7 @@ pub fn check_case_with(
     let opts = CompileOptions {
         reuse: false,
         guard: true,
-        kernels: policy,
-        ..Default::default()
+        ..opts
     };
     let mut gp = Program::compile(gpu, b.graph.clone(), opts).map_err(|e| e.context(&kind))?;
     let prog = gp
@@ -327,6 +343,7 @@ pub fn check_case_with(
         p.check_guards().map_err(|e| e.context(&kind))?;
     }
     let mut diffs = Vec::new();
+    let mut outputs = Vec::new();
     for &o in &b.outputs {
         let want = cpu.read(o)?;
         let got = gp.read(o)?;
@@ -336,8 +353,13 @@ pub fn check_case_with(
         let d = diff(&got.data, &want.data);
         let bound = tol * d.max_abs_ref.max(1e-30);
         diffs.push((d, bound));
+        outputs.push(got);
     }
-    Ok(CheckReport { name, diffs })
+    Ok(CheckReport {
+        name,
+        diffs,
+        outputs,
+    })
 }
 
 /// Check mode in a test: run `case` on both backends and assert every output agrees within

@@ -8,18 +8,20 @@
 //! - the CPU core: an im2col over bands of output rows, each band multiplied by the weight
 //!   matrix with a single-threaded gemm straight into the output ([`band_gemm`]);
 //! - the GPU side: the weights packed once when the program is compiled ([`pack_weights`],
-//!   one layout for every kernel), the choice of kernel family and tile ([`Tile::choose`], the
-//!   one place it is made), and one dispatch ([`dispatch`]) of `shaders/conv.wgsl` (portable,
+//!   one layout for every kernel), the choice of kernel family and tile ([`config::choose`], the
+//!   one place it is made, per adapter class and tuning cache), and one dispatch ([`dispatch`]) of `shaders/conv.wgsl` (portable,
 //!   workgroup-memory tiled implicit GEMM) or `shaders/conv_sg.wgsl` (subgroup broadcasts),
 //!   both including `shaders/conv_io.wgsl` (parameters, bindings, geometry, epilogue).
 //!
 //! Both kernel families accumulate every output in the same order (taps outer, input channels
 //! inner), so they give the same bits.
 
+pub mod config;
 mod conv2d;
 mod conv3d;
 mod convt3d;
 
+pub use config::{ConvConfig, ConvShape};
 pub use conv2d::Conv2d;
 pub use conv3d::Conv3d;
 pub use convt3d::ConvTranspose3d;
@@ -28,7 +30,7 @@ pub(crate) use conv3d::geo3;
 
 use super::Act;
 use crate::error::Result;
-use crate::gpu::{grid, Gpu, Kernel, Kernels, Params};
+use crate::gpu::{grid, Gpu, Params};
 use crate::graph::{BufRef, Encoder, GpuIo, Op};
 use crate::tensor::shape_str;
 use crate::{bail, Tensor};
@@ -570,99 +572,6 @@ fn im2col(g: &Geo, xb: &[f32], r0: usize, r1: usize, col: &mut [f32]) {
 
 // ---- GPU -----------------------------------------------------------------------------------
 
-/// Invocations per workgroup of the subgroup kernel.
-const SG_NT: usize = 64;
-/// K step of the tiled kernel (input channels per workgroup-memory stage).
-const TILED_BK: usize = 8;
-
-/// The GPU kernel of one convolution: its family and its tile.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub(crate) enum Tile {
-    /// `shaders/conv_sg.wgsl`: `4 bq` output channels of `rn` output positions per invocation
-    /// (32 accumulators), [`SG_NT`] invocations per workgroup.
-    Subgroup { bq: usize, rn: usize },
-    /// `shaders/conv.wgsl`: `tm x tn` invocations, each `4 rq` rows x `4 cq` columns (vec4
-    /// tiles), each loading `cpt` B-tile columns.
-    Tiled {
-        tm: usize,
-        tn: usize,
-        rq: usize,
-        cq: usize,
-        cpt: usize,
-    },
-}
-
-impl Tile {
-    /// The kernel family and tile for `cout` output channels under the program's resolved
-    /// policy: the one place both are chosen. Narrow layers get narrow tiles so that the 8-
-    /// and 16-channel convolutions don't waste most of a tile. The subgroup kernel broadcasts
-    /// its `bq` weight vec4s from the first `bq` lanes, so it needs subgroups of at least `bq`
-    /// lanes: on narrower ones `bq` shrinks (and `rn` grows, keeping 32 accumulators); below
-    /// 4 lanes the portable kernel runs (the policy never resolves to fewer).
-    pub fn choose(k: Kernels, cout: usize) -> Tile {
-        match k.subgroup_lanes {
-            Some(lanes) if lanes >= 4 => {
-                let (bm, rn) = sg_tile(cout);
-                let bq = (bm / 4).min(lanes as usize);
-                Tile::Subgroup {
-                    bq,
-                    rn: rn * (bm / 4) / bq,
-                }
-            }
-            _ => Tile::tiled(cout),
-        }
-    }
-
-    /// The tile of the portable kernel for `cout` output channels.
-    fn tiled(cout: usize) -> Tile {
-        let (tm, tn, rm, rn, cpt) = match cout {
-            0..=8 => (1, 64, 8, 4, 4),
-            9..=16 => (2, 64, 8, 4, 2),
-            17..=32 => (4, 64, 8, 4, 1),
-            33..=64 => (8, 32, 8, 4, 1),
-            _ => (16, 16, 8, 8, 1),
-        };
-        Tile::Tiled {
-            tm,
-            tn,
-            rq: rm / 4,
-            cq: rn / 4,
-            cpt,
-        }
-    }
-
-    /// (output channels, output positions) of one workgroup.
-    fn block(&self) -> (usize, usize) {
-        match *self {
-            Tile::Subgroup { bq, rn } => (4 * bq, SG_NT * rn),
-            Tile::Tiled { tm, tn, rq, cq, .. } => (4 * tm * rq, 4 * tn * cq),
-        }
-    }
-
-    fn kernel(&self, transposed: bool) -> Kernel {
-        let k = match *self {
-            Tile::Subgroup { bq, rn } => Kernel::new("conv_sg.wgsl", "main")
-                .define("BQ", bq as i64)
-                .define("RN", rn as i64)
-                .define("NT", SG_NT as i64),
-            Tile::Tiled {
-                tm,
-                tn,
-                rq,
-                cq,
-                cpt,
-            } => Kernel::new("conv.wgsl", "main")
-                .define("TM", tm as i64)
-                .define("TN", tn as i64)
-                .define("RQ", rq as i64)
-                .define("CQ", cq as i64)
-                .define("CPT", cpt as i64)
-                .define("BK", TILED_BK as i64),
-        };
-        k.define("TRANSPOSED", transposed as i64)
-    }
-}
-
 /// (output channels, output positions) per invocation of the subgroup kernel: 32
 /// accumulators.
 fn sg_tile(cout: usize) -> (usize, usize) {
@@ -756,7 +665,8 @@ pub(crate) fn dispatch(
     transposed: bool,
     b: &ConvBufs,
 ) -> Result<()> {
-    let tile = Tile::choose(enc.kernels(), g.cout);
+    let shape = ConvShape::of(g, transposed);
+    let tile = config::choose(enc, &shape);
     // Positions of one (image, parity) plane: output voxels, or input positions per parity.
     let n_pix = if transposed { g.in_vox() } else { g.out_vox() };
     let (bm, bn) = tile.block();
@@ -809,54 +719,6 @@ pub(crate) fn dispatch(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Every tiled configuration satisfies what conv.wgsl's load pattern assumes (LW, KSTEP
-    /// and RPC there) and stays within 256 invocations.
-    #[test]
-    fn tiled_configurations_fit_the_load_pattern() {
-        for cout in [1, 8, 9, 16, 17, 32, 33, 64, 65, 1000] {
-            let Tile::Tiled {
-                tm,
-                tn,
-                rq,
-                cq,
-                cpt,
-            } = Tile::tiled(cout)
-            else {
-                unreachable!()
-            };
-            let (nt, bn) = (tm * tn, 4 * tn * cq);
-            assert!(nt <= 256 && rq > 0 && cq > 0, "cout {cout}");
-            assert!(bn % cpt == 0, "cout {cout}");
-            let lw = bn / cpt;
-            assert!(nt % lw == 0 && TILED_BK % (nt / lw) == 0, "cout {cout}");
-        }
-    }
-
-    /// At every subgroup width the policy can resolve to, the subgroup tile broadcasts from
-    /// lanes that exist (`bq <= lanes`), keeps 32 accumulators, and its channel block divides
-    /// the packed Cout; the portable policy gets the tiled kernel.
-    #[test]
-    fn tiles_serve_every_subgroup_width() {
-        for lanes in [4u32, 8, 16, 32, 64, 128] {
-            let k = Kernels {
-                subgroup_lanes: Some(lanes),
-                precision: crate::gpu::Precision::F32,
-            };
-            for cout in [1, 7, 8, 9, 16, 17, 32, 33, 96, 130] {
-                let Tile::Subgroup { bq, rn } = Tile::choose(k, cout) else {
-                    panic!("lanes {lanes} cout {cout}: not the subgroup kernel");
-                };
-                assert!(bq <= lanes as usize, "lanes {lanes} cout {cout}: bq {bq}");
-                assert_eq!(4 * bq * rn, 32, "lanes {lanes} cout {cout}");
-                assert_eq!(packed_cout(cout) % (4 * bq), 0, "lanes {lanes} cout {cout}");
-            }
-        }
-        assert!(matches!(
-            Tile::choose(Kernels::PORTABLE, 64),
-            Tile::Tiled { .. }
-        ));
-    }
 
     /// The packed layout: every weight lands at `(tap * Cin + ci) * Coutp + co`, the padding
     /// channels are zero, and the transposed layout reads `[Cin, Cout, taps]`.
