@@ -67,11 +67,18 @@ struct TuneArgs {
     /// At most this many shapes (the first in graph order).
     #[arg(long, value_name = "N")]
     max_shapes: Option<usize>,
+    /// At most this many candidates per shape and family (the first; the default is always
+    /// timed): a quick smoke run on a slow adapter.
+    #[arg(long, value_name = "N")]
+    max_candidates: Option<usize>,
     /// The cache file to write (default: as `--tune-cache` of the other commands: the adapter's
     /// file in the user's cache folder, or $BICMP_TUNE_CACHE). Entries of a valid cache
     /// already there are kept unless re-measured.
     #[arg(long, value_name = "FILE")]
     cache: Option<std::path::PathBuf>,
+    /// Only list the shapes that would be tuned (after --filter and --max-shapes).
+    #[arg(long)]
+    list: bool,
 }
 
 #[derive(Args)]
@@ -239,7 +246,14 @@ fn tune(a: TuneArgs) -> bicmp::Result<()> {
         reps: a.reps,
         filter: a.filter.clone(),
         max_shapes: a.max_shapes,
+        max_candidates: a.max_candidates,
     };
+    if a.list {
+        for k in bicmp::tune::network_shapes(&gpu, &weights, &opts)? {
+            println!("{k}");
+        }
+        return Ok(());
+    }
     let mut table = bicmp::tune::tune(&gpu, &weights, &opts, &mut |l| println!("{l}"))?;
     let measured = table.len();
     // Keep what a valid cache already holds for other shapes (other sizes, other filters).

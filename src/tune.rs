@@ -372,6 +372,9 @@ pub struct TuneOptions {
     pub filter: Option<String>,
     /// At most this many shapes (the first in graph order).
     pub max_shapes: Option<usize>,
+    /// At most this many candidates per shape and family (the first of the list; the default
+    /// is always timed): for smoke tests on slow adapters.
+    pub max_candidates: Option<usize>,
 }
 
 /// A one-node graph computing a convolution of `shape` on random inputs, and its inputs.
@@ -433,6 +436,27 @@ fn time_program(p: &mut Program, reps: usize) -> Result<f64> {
     Ok(times[times.len() / 2])
 }
 
+/// The distinct convolution shapes of the network at `opts`' size (its filter and shape
+/// limit applied), in graph order.
+pub fn network_shapes(
+    gpu: &Arc<Gpu>,
+    weights: &crate::weights::Weights,
+    opts: &TuneOptions,
+) -> Result<Vec<String>> {
+    use crate::model::{Model, ModelOptions};
+    let model = Model::build(weights, opts.height, opts.width, &ModelOptions::default())?;
+    let all = crate::graph::record::conv_shapes(gpu, &model.graph, &CompileOptions::default())?;
+    let mut shapes: Vec<String> = all
+        .into_iter()
+        .map(|(k, _)| k)
+        .filter(|k| opts.filter.as_ref().is_none_or(|f| k.contains(f.as_str())))
+        .collect();
+    if let Some(m) = opts.max_shapes {
+        shapes.truncate(m);
+    }
+    Ok(shapes)
+}
+
 /// Tune the convolutions of the network at `opts`' size on `gpu` (see the module docs);
 /// `progress` gets one line per shape (the winner per family and its speedup over the
 /// default). The table is keyed by the present adapter.
@@ -442,7 +466,6 @@ pub fn tune(
     opts: &TuneOptions,
     progress: &mut dyn FnMut(&str),
 ) -> Result<TuneTable> {
-    use crate::model::{Model, ModelOptions};
     let families: Vec<(KernelFamily, Option<u32>)> = match opts.family {
         KernelFamily::Portable => vec![(KernelFamily::Portable, None)],
         KernelFamily::Subgroup => {
@@ -457,17 +480,7 @@ pub fn tune(
             v
         }
     };
-    let model = Model::build(weights, opts.height, opts.width, &ModelOptions::default())?;
-    let all = crate::graph::record::conv_shapes(gpu, &model.graph, &CompileOptions::default())?;
-    drop(model);
-    let mut shapes: Vec<String> = all
-        .into_iter()
-        .map(|(k, _)| k)
-        .filter(|k| opts.filter.as_ref().is_none_or(|f| k.contains(f.as_str())))
-        .collect();
-    if let Some(m) = opts.max_shapes {
-        shapes.truncate(m);
-    }
+    let shapes = network_shapes(gpu, weights, opts)?;
     if shapes.is_empty() {
         bail!("no convolution shape to tune (--filter matches none)");
     }
@@ -506,7 +519,10 @@ pub fn tune(
             };
             let k = gpu.kernels(&policy)?;
             let default = ConvConfig::default_for(gpu.class(), k, shape.cout);
-            let cands = candidates(fam, shape.cout, lanes, &gpu.limits);
+            let mut cands = candidates(fam, shape.cout, lanes, &gpu.limits);
+            if let Some(m) = opts.max_candidates {
+                cands.truncate(m);
+            }
             let mut results: Vec<(ConvConfig, f64)> = Vec::new();
             for c in cands
                 .iter()

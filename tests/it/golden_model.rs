@@ -101,6 +101,17 @@ fn compare(
 }
 
 fn case2(backend: Backend) {
+    // The kernel family from BICMP_TEST_KERNELS (auto by default; subgroup_widths runs this
+    // test as a child with each family).
+    let opts = bicmp::graph::CompileOptions {
+        kernels: crate::subgroup_widths::test_policy(),
+        ..Default::default()
+    };
+    case2_with(backend, opts);
+}
+
+/// Case 2 compiled with `opts`; returns the program's statistics.
+fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::graph::ProgramStats {
     let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
     let w = Weights::seeded();
     let model = Model::build(
@@ -113,12 +124,6 @@ fn case2(backend: Backend) {
         },
     )
     .unwrap();
-    // The kernel family from BICMP_TEST_KERNELS (auto by default; subgroup_widths runs this
-    // test as a child with each family).
-    let opts = bicmp::graph::CompileOptions {
-        kernels: crate::subgroup_widths::test_policy(),
-        ..Default::default()
-    };
     let mut runner = Runner::with_options(&backend, model, opts).unwrap();
     let out = runner.run(&inputs_from(&r)).unwrap();
     assert_eq!(out.predictions.len(), 12);
@@ -135,6 +140,61 @@ fn case2(backend: Backend) {
         backend.describe(),
         failures.join("\n")
     );
+    runner.program.stats()
+}
+
+/// Case 2 on the GPU with a tuning cache that forces a configuration other than the
+/// adapter's default on every convolution shape (the last candidate of its list; the two
+/// families alternate where the adapter has subgroups), written to a file and read back as
+/// the CLI does: the program reports every shape tuned and every stage tensor holds its
+/// golden bound.
+#[test]
+fn case2_every_stage_tensor_gpu_with_a_cache_of_non_default_configurations() {
+    use bicmp::gpu::{KernelFamily, KernelPolicy};
+    use bicmp::ops::conv::config::{candidates, ConvConfig, ConvShape};
+    let Some(b) = bicmp::ops::harness::test_gpu() else {
+        return;
+    };
+    let Backend::Gpu(g) = &b else { unreachable!() };
+    let model = Model::build(&Weights::seeded(), 80, 144, &ModelOptions::default()).unwrap();
+    let shapes = bicmp::graph::record::conv_shapes(g, &model.graph, &Default::default()).unwrap();
+    let mut t = bicmp::tune::TuneTable::new(bicmp::tune::TuneKey::of(g), "144x80".into());
+    for (i, (key, _)) in shapes.iter().enumerate() {
+        let cout = ConvShape::parse(key).unwrap().cout;
+        let (fam, lanes) = match g.subgroup_support() {
+            Ok(l) if i % 2 == 1 => (KernelFamily::Subgroup, Some(l)),
+            _ => (KernelFamily::Portable, None),
+        };
+        let k = g
+            .kernels(&KernelPolicy {
+                family: fam,
+                ..Default::default()
+            })
+            .unwrap();
+        let default = ConvConfig::default_for(g.class(), k, cout);
+        let c = candidates(fam, cout, lanes, &g.limits)
+            .into_iter()
+            .rev()
+            .find(|c| *c != default)
+            .unwrap();
+        let e = bicmp::tune::TuneEntry {
+            config: c,
+            seconds: 1.0,
+            default_seconds: 1.0,
+        };
+        t.entries.insert((key.clone(), fam), e);
+    }
+    let path = crate::common::tmpdir("golden-tune").join("tune.json");
+    t.save(&path).unwrap();
+    let st = bicmp::tune::load_for(g, &path);
+    let table = st.table().unwrap_or_else(|| panic!("{}", st.describe()));
+    let opts = bicmp::graph::CompileOptions {
+        tuning: Some(table),
+        ..Default::default()
+    };
+    let stats = case2_with(b.clone(), opts);
+    assert_eq!(stats.conv_shapes, shapes.len());
+    assert_eq!(stats.conv_shapes_tuned, shapes.len());
 }
 
 #[test]

@@ -27,6 +27,7 @@ mod pipeline;
 mod pipeline_ref;
 mod sequence;
 mod subgroup_widths;
+mod tune_cache;
 mod weights_load;
 mod weights_mutation;
 mod weights_pth;
