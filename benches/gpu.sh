@@ -5,6 +5,7 @@
 #   benches/gpu.sh --bicmp PATH/bicmp --repo PATH/Bi-CMPStereo [--out DIR] [--size HxW]
 #                  [--reps N] [--python python3] [--device cuda|cpu] [--skip-official]
 #                  [--skip-case3]   (case 3 takes minutes on a software adapter)
+#                  [--skip-tune] [--tune-limit SECONDS]   (bicmp tune, 150 s at most by default)
 #
 # Needs: the bicmp binary built elsewhere (release), a Vulkan loader and the GPU's ICD (e.g.
 # VK_DRIVER_FILES=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json), a checkout of
@@ -17,7 +18,9 @@
 #   2. golden case 2 (80x144) on the GPU with --kernels portable and --kernels subgroup, and
 #      case 3 (480x640) in f32, each against the official outputs stored in the case file,
 #      within the golden tests' bounds (`bicmp run-tensors --check`);
-#   3. bicmp bench model at --size in f32 (JSON);
+#   3. bicmp tune at --size (the cache goes to OUT/tune.json; killed after --tune-limit, and
+#      then not written), golden case 2 with that cache, and bicmp bench model at --size in
+#      f32 with the class defaults (--no-tune-cache) and with the cache (JSON);
 #   4. benches/official_forward.py at --size in fp32-strict, tf32 and fp16-autocast (JSON);
 #   5. a table of the medians and their ratios to the official fp32-strict time.
 # Everything is written under --out (default ./gpu-bench-out); the table also to stdout.
@@ -26,7 +29,7 @@
 set -u -o pipefail
 
 BICMP="" REPO="" OUTDIR="gpu-bench-out" SIZE="480x640" REPS=10 PY=python3 DEVICE=cuda
-SKIP_OFFICIAL=0 SKIP_CASE3=0
+SKIP_OFFICIAL=0 SKIP_CASE3=0 SKIP_TUNE=0 TUNE_LIMIT=150
 while [ $# -gt 0 ]; do
     case "$1" in
         --bicmp) BICMP=$2; shift 2 ;;
@@ -38,7 +41,9 @@ while [ $# -gt 0 ]; do
         --device) DEVICE=$2; shift 2 ;;
         --skip-official) SKIP_OFFICIAL=1; shift ;;
         --skip-case3) SKIP_CASE3=1; shift ;;
-        -h|--help) sed -n '2,27p' "$0"; exit 0 ;;
+        --skip-tune) SKIP_TUNE=1; shift ;;
+        --tune-limit) TUNE_LIMIT=$2; shift 2 ;;
+        -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
         *) echo "error: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -66,10 +71,11 @@ WEIGHTS="$OUTDIR/seeded.safetensors"
 step "seeded weights (the golden cases' weights)"
 "$BICMP" weights seeded --out "$WEIGHTS" 2>&1 | tee -a "$LOG" || exit 1
 
-golden() { # name case kernels
+golden() { # name case kernels [extra run-tensors flags]
     local name=$1 case=$2 kernels=$3 t0 t1
+    shift 3
     t0=$(date +%s.%N)
-    if "$BICMP" run-tensors --backend gpu --kernels "$kernels" --precision f32 \
+    if "$BICMP" run-tensors --backend gpu --kernels "$kernels" --precision f32 "$@" \
         --weights "$WEIGHTS" --input "$HERE/tests/data/golden/$case.safetensors.zst" \
         --output "$OUTDIR/$name.safetensors" --check 2>&1 | tee "$OUTDIR/$name.txt" | tee -a "$LOG"; then
         RESULT[$name]="pass"
@@ -83,7 +89,9 @@ golden() { # name case kernels
 step "golden case 2 (80x144), portable kernels"
 golden case2-portable case2 portable
 step "golden case 2 (80x144), subgroup kernels"
-if grep -q "kernels auto picks: *subgroup" "$OUTDIR/info.txt"; then
+# Subgroup kernels usable: auto picks them (software adapters), or a GPU class defaults to the
+# tiled kernels "although it has subgroups" (bicmp info's wording).
+if grep -Eq "kernels auto picks: *(subgroup|portable .*although it has subgroups)" "$OUTDIR/info.txt"; then
     golden case2-subgroup case2 subgroup
 else
     RESULT[case2-subgroup]="not run (the adapter has no usable subgroups, see info.txt)"
@@ -93,9 +101,29 @@ if [ "$SKIP_CASE3" = 0 ]; then
     golden case3-f32 case3 auto
 fi
 
-step "bicmp bench model ${H}x${W}, f32"
+TUNE="$OUTDIR/tune.json"
+if [ "$SKIP_TUNE" = 0 ]; then
+    step "bicmp tune ${W}x${H} (every candidate configuration of every convolution shape; at most ${TUNE_LIMIT} s)"
+    rm -f "$TUNE"
+    timeout "$TUNE_LIMIT" "$BICMP" tune --size "${W}x${H}" --reps 3 --cache "$TUNE" 2>&1 \
+        | tee "$OUTDIR/tune.txt" | tee -a "$LOG"
+    [ -f "$TUNE" ] || say "no tuning cache written (timed out or failed): the benchmarks use the class defaults"
+    if [ -f "$TUNE" ]; then
+        step "golden case 2 (80x144), kernels auto with the tuning cache (its shapes at 80x144 use defaults unless tuned)"
+        golden case2-tuned case2 auto --tune-cache "$TUNE"
+    fi
+fi
+
+step "bicmp bench model ${H}x${W}, f32, the adapter class's default configurations"
 "$BICMP" bench model --backend gpu --precision f32 --height "$H" --width "$W" --reps "$REPS" \
-    --json "$OUTDIR/bicmp-f32.json" 2>&1 | tee -a "$LOG" || STATUS=1
+    --no-tune-cache --json "$OUTDIR/bicmp-f32-defaults.json" 2>&1 | tee -a "$LOG" || STATUS=1
+if [ -f "$TUNE" ]; then
+    step "bicmp bench model ${H}x${W}, f32, tuned (bicmp tune's cache)"
+    "$BICMP" bench model --backend gpu --precision f32 --height "$H" --width "$W" --reps "$REPS" \
+        --tune-cache "$TUNE" --json "$OUTDIR/bicmp-f32.json" 2>&1 | tee -a "$LOG" || STATUS=1
+else
+    cp "$OUTDIR/bicmp-f32-defaults.json" "$OUTDIR/bicmp-f32.json"
+fi
 
 if [ "$SKIP_OFFICIAL" = 0 ]; then
     for prec in fp32-strict tf32 fp16-autocast; do
@@ -114,9 +142,9 @@ out, device = sys.argv[1], sys.argv[2]
 def load(name):
     p = os.path.join(out, name)
     return json.load(open(p)) if os.path.exists(p) else None
-rows = [("bicmp f32", load("bicmp-f32.json"))]
+rows = [("bicmp f32", load("bicmp-f32.json")), ("bicmp f32, class defaults (untuned)", load("bicmp-f32-defaults.json"))]
 rows += [(f"official {p}", load(f"official-{p}.json")) for p in ("fp32-strict", "tf32", "fp16-autocast")]
-base = rows[1][1]["median_s"] if rows[1][1] else None
+base = rows[2][1]["median_s"] if rows[2][1] else None
 print(f"GPU: {device}")
 print()
 print("| run | median s | min s | peak memory MiB | vs official fp32-strict |")
@@ -132,6 +160,6 @@ for name, r in rows:
 EOF
 say ""
 say "fidelity (golden bounds, bicmp run-tensors --check):"
-for k in case2-portable case2-subgroup case3-f32; do say "  $k: ${RESULT[$k]:-not run}"; done
+for k in case2-portable case2-subgroup case2-tuned case3-f32; do say "  $k: ${RESULT[$k]:-not run}"; done
 say "outputs in $OUTDIR"
 exit $STATUS

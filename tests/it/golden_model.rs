@@ -144,10 +144,11 @@ fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::gr
 }
 
 /// Case 2 on the GPU with a tuning cache that forces a configuration other than the
-/// adapter's default on every convolution shape (the last candidate of its list; the two
-/// families alternate where the adapter has subgroups), written to a file and read back as
-/// the CLI does: the program reports every shape tuned and every stage tensor holds its
-/// golden bound.
+/// adapter's default on every convolution shape (the last candidate of its list; where the
+/// adapter has subgroups, every sixth shape in the tiled family and the others in the
+/// subgroup family, which is several times faster on lavapipe), written to a file and read
+/// back as the CLI does: the program reports every shape tuned and every stage tensor holds
+/// its golden bound.
 #[test]
 fn case2_every_stage_tensor_gpu_with_a_cache_of_non_default_configurations() {
     use bicmp::gpu::{KernelFamily, KernelPolicy};
@@ -162,7 +163,7 @@ fn case2_every_stage_tensor_gpu_with_a_cache_of_non_default_configurations() {
     for (i, (key, _)) in shapes.iter().enumerate() {
         let cout = ConvShape::parse(key).unwrap().cout;
         let (fam, lanes) = match g.subgroup_support() {
-            Ok(l) if i % 2 == 1 => (KernelFamily::Subgroup, Some(l)),
+            Ok(l) if i % 6 != 0 => (KernelFamily::Subgroup, Some(l)),
             _ => (KernelFamily::Portable, None),
         };
         let k = g
