@@ -18,9 +18,10 @@
 #   2. golden case 2 (80x144) on the GPU with --kernels portable and --kernels subgroup, and
 #      case 3 (480x640) in f32, each against the official outputs stored in the case file,
 #      within the golden tests' bounds (`bicmp run-tensors --check`);
-#   3. bicmp tune at --size (the cache goes to OUT/tune.json; killed after --tune-limit, and
-#      then not written), golden case 2 with that cache, and bicmp bench model at --size in
-#      f32 with the class defaults (--no-tune-cache) and with the cache (JSON);
+#   3. bicmp tune at --size and at case 2's 144x80 (the cache goes to OUT/tune.json; each
+#      killed after --tune-limit, and then not written), golden case 2 with that cache, and
+#      bicmp bench model at --size in f32 with the class defaults (--no-tune-cache) and with
+#      the cache (JSON);
 #   4. benches/official_forward.py at --size in fp32-strict, tf32 and fp16-autocast (JSON);
 #   5. a table of the medians and their ratios to the official fp32-strict time.
 # Everything is written under --out (default ./gpu-bench-out); the table also to stdout.
@@ -43,7 +44,7 @@ while [ $# -gt 0 ]; do
         --skip-case3) SKIP_CASE3=1; shift ;;
         --skip-tune) SKIP_TUNE=1; shift ;;
         --tune-limit) TUNE_LIMIT=$2; shift 2 ;;
-        -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,29p' "$0"; exit 0 ;;
         *) echo "error: unknown argument $1 (see --help)" >&2; exit 2 ;;
     esac
 done
@@ -109,7 +110,12 @@ if [ "$SKIP_TUNE" = 0 ]; then
         | tee "$OUTDIR/tune.txt" | tee -a "$LOG"
     [ -f "$TUNE" ] || say "no tuning cache written (timed out or failed): the benchmarks use the class defaults"
     if [ -f "$TUNE" ]; then
-        step "golden case 2 (80x144), kernels auto with the tuning cache (its shapes at 80x144 use defaults unless tuned)"
+        # Case 2's own shapes (80x144) into the same cache (the entries above are kept), so that
+        # the fidelity check runs the tuned configurations.
+        step "bicmp tune 144x80 (golden case 2's shapes, added to the cache; at most ${TUNE_LIMIT} s)"
+        timeout "$TUNE_LIMIT" "$BICMP" tune --size 144x80 --reps 1 --cache "$TUNE" 2>&1 \
+            | tee "$OUTDIR/tune-case2.txt" | tee -a "$LOG"
+        step "golden case 2 (80x144), kernels auto with the tuning cache"
         golden case2-tuned case2 auto --tune-cache "$TUNE"
     fi
 fi

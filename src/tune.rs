@@ -110,10 +110,6 @@ pub struct TuneTable {
     pub path: Option<PathBuf>,
 }
 
-fn family_name(f: KernelFamily) -> &'static str {
-    f.name()
-}
-
 impl TuneTable {
     pub fn new(key: TuneKey, size: String) -> TuneTable {
         TuneTable {
@@ -159,7 +155,7 @@ impl TuneTable {
             .map(|((shape, fam), e)| {
                 serde_json::json!({
                     "shape": shape,
-                    "family": family_name(*fam),
+                    "family": fam.name(),
                     "config": e.config.name(),
                     "seconds": e.seconds,
                     "default_seconds": e.default_seconds,

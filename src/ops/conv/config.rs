@@ -114,27 +114,6 @@ impl ConvShape {
         };
         (sh.key() == key).then_some(sh)
     }
-
-    /// Positions of one (image, parity) plane: output voxels, or input positions per parity.
-    pub(crate) fn n_pix(&self) -> usize {
-        if self.transposed {
-            return self.i.iter().product();
-        }
-        (0..3)
-            .map(|a| (self.i[a] + 2 * self.p[a] - self.k[a]) / self.s[a] + 1)
-            .product()
-    }
-
-    /// Multiply-accumulates of one run (for the speed lines of `bicmp tune`).
-    pub fn macs(&self) -> u64 {
-        let taps: usize = if self.transposed {
-            27
-        } else {
-            self.k.iter().product()
-        };
-        let out = if self.transposed { 8 } else { 1 } * self.n_pix();
-        (self.n * out * self.cout * self.cin * taps) as u64 / if self.transposed { 8 } else { 1 }
-    }
 }
 
 /// The kernel and tile of one convolution.
@@ -663,7 +642,6 @@ mod tests {
         };
         assert_eq!(s.key(), "conv n1 ci3 co32 i1x48x64 k1x3x3 s1x2x2 p0x1x1");
         assert_eq!(ConvShape::parse(&s.key()), Some(s.clone()));
-        assert_eq!(s.n_pix(), 24 * 32);
         let t = ConvShape {
             transposed: true,
             k: [3; 3],
