@@ -406,8 +406,9 @@ impl ConvConfig {
 /// Every configuration `bicmp tune` times for `cout` output channels in `family` (Portable:
 /// the tiled kernel; Subgroup: the subgroup kernel, on subgroups of at least `lanes`), valid
 /// on an adapter with `limits` ([`ConvConfig::check`]). Tile shapes per channel band (no
-/// tile much wider than the layer), each with scalar or vec4 weight loads and 8- or
-/// 16-channel staging; subgroup tiles of 16 to 64 accumulators in 64 or 128 invocations.
+/// tile much wider than the layer; every class's default among them), each with scalar or
+/// vec4 weight loads and 8- or 16-channel staging; subgroup tiles of the two widest channel
+/// blocks with 32 or 64 accumulators in 64 or 128 invocations.
 pub fn candidates(
     family: KernelFamily,
     cout: usize,
@@ -417,53 +418,37 @@ pub fn candidates(
     let mut out = Vec::new();
     match family {
         KernelFamily::Subgroup => {
-            let bm = sg_tile(cout).0;
-            for bq in [2, 4, 8] {
-                for rn in [1, 2, 4, 8] {
+            // The widest channel block the packed layout allows and half of it; 32 or 64
+            // accumulators; 64 or 128 invocations.
+            let bq_max = (sg_tile(cout).0 / 4).min(8);
+            for bq in [bq_max, bq_max / 2] {
+                for acc in [32, 64] {
                     for nt in [64, 128] {
-                        let acc = 4 * bq * rn;
-                        if 4 * bq <= bm && (16..=64).contains(&acc) {
-                            out.push(ConvConfig::Subgroup { bq, rn, nt });
+                        if bq >= 2 {
+                            out.push(ConvConfig::Subgroup {
+                                bq,
+                                rn: acc / (4 * bq),
+                                nt,
+                            });
                         }
                     }
                 }
             }
         }
         _ => {
+            // (tm, tn, rq, cq): the defaults of every class (software, discrete, integrated)
+            // and one or two more per band.
             let shapes: &[(usize, usize, usize, usize)] = match cout {
-                0..=8 => &[(1, 64, 2, 1), (2, 32, 1, 2), (2, 64, 1, 1), (2, 32, 1, 1)],
-                9..=16 => &[
-                    (2, 64, 2, 1),
-                    (4, 64, 1, 1),
-                    (2, 32, 2, 2),
-                    (4, 32, 1, 2),
-                    (1, 64, 2, 1),
-                ],
-                17..=32 => &[
-                    (4, 64, 2, 1),
-                    (4, 32, 2, 2),
-                    (4, 16, 2, 2),
-                    (8, 32, 1, 1),
-                    (4, 32, 2, 1),
-                    (2, 64, 2, 1),
-                ],
-                33..=64 => &[
-                    (8, 32, 2, 1),
-                    (8, 16, 2, 2),
-                    (8, 8, 2, 2),
-                    (4, 32, 2, 2),
-                    (8, 32, 1, 2),
-                    (4, 64, 2, 1),
-                    (8, 16, 2, 1),
-                ],
+                0..=8 => &[(1, 64, 2, 1), (2, 64, 1, 1), (2, 32, 1, 2)],
+                9..=16 => &[(2, 64, 2, 1), (4, 32, 1, 2), (2, 32, 2, 2)],
+                17..=32 => &[(4, 64, 2, 1), (4, 32, 2, 2), (4, 32, 2, 1), (4, 16, 2, 2)],
+                33..=64 => &[(8, 32, 2, 1), (8, 16, 2, 2), (8, 16, 2, 1), (8, 8, 2, 2)],
                 _ => &[
                     (16, 16, 2, 2),
                     (8, 16, 2, 2),
-                    (8, 32, 2, 1),
-                    (16, 8, 2, 2),
-                    (8, 8, 2, 2),
-                    (4, 32, 2, 2),
                     (8, 16, 2, 1),
+                    (16, 8, 2, 2),
+                    (4, 32, 2, 2),
                 ],
             };
             for &(tm, tn, rq, cq) in shapes {
@@ -661,6 +646,20 @@ mod tests {
     /// tuned, so the forced configuration is the one that ran.
     #[test]
     fn every_candidate_matches_cpu_with_guard_words() {
+        every_candidate(false);
+    }
+
+    /// [`every_candidate_matches_cpu_with_guard_words`] with every candidate on the
+    /// transposed case too (CI runs the transposed kernel with the default and the first and
+    /// last candidates of each family: the tile code the candidates differ in does not depend
+    /// on TRANSPOSED, and each kernel is one more pipeline for lavapipe's LLVM to compile).
+    #[test]
+    #[ignore = "compiles every candidate's transposed pipeline: minutes on lavapipe; run by hand"]
+    fn every_candidate_matches_cpu_with_guard_words_transposed_too() {
+        every_candidate(true);
+    }
+
+    fn every_candidate(all_transposed: bool) {
         use crate::backend::Backend;
         use crate::graph::CompileOptions;
         use crate::ops::harness::{check_case_opts, test_gpu, test_seed, Case};
@@ -729,7 +728,12 @@ mod tests {
                     (r.outputs, what)
                 };
                 let (want, _) = run(None);
-                for c in candidates(fam, cout, lanes, &g.limits) {
+                let mut cands = candidates(fam, cout, lanes, &g.limits);
+                if key.starts_with("convt") && !all_transposed {
+                    let last = cands.len() - 1;
+                    cands = vec![cands[0], cands[last]];
+                }
+                for c in cands {
                     let (got, what) = run(Some(c));
                     assert!(
                         got.iter().zip(&want).all(|(a, b)| a.data == b.data),
@@ -739,7 +743,7 @@ mod tests {
                 }
             }
         }
-        assert!(ran >= 5 * 12, "only {ran} configurations ran");
+        assert!(ran >= 4 * 12, "only {ran} configurations ran");
     }
 
     /// Configurations the adapter cannot run are refused with the reason.
