@@ -158,21 +158,26 @@ const VENDOR_APPLE: u32 = 0x106b;
 
 impl AdapterClass {
     pub fn of(info: &wgpu::AdapterInfo) -> AdapterClass {
+        AdapterClass::classify(info.device_type, info.vendor, &info.name)
+    }
+
+    /// The class of an adapter of this device type, PCI vendor id and name.
+    pub fn classify(device_type: wgpu::DeviceType, vendor: u32, name: &str) -> AdapterClass {
         use wgpu::DeviceType as D;
-        let name = info.name.to_lowercase();
+        let name = name.to_lowercase();
         let software = [
             "llvmpipe",
             "lavapipe",
             "swiftshader",
             "microsoft basic render",
         ];
-        if info.device_type == D::Cpu || software.iter().any(|s| name.contains(s)) {
+        if device_type == D::Cpu || software.iter().any(|s| name.contains(s)) {
             return AdapterClass::Software;
         }
-        if info.vendor == VENDOR_APPLE || name.starts_with("apple") {
+        if vendor == VENDOR_APPLE || name.starts_with("apple") {
             return AdapterClass::Apple;
         }
-        match (info.device_type, info.vendor) {
+        match (device_type, vendor) {
             (D::DiscreteGpu, VENDOR_NVIDIA) => AdapterClass::DiscreteNvidia,
             (D::DiscreteGpu, VENDOR_AMD | VENDOR_AMD_ALT) => AdapterClass::DiscreteAmd,
             (D::DiscreteGpu, _) => AdapterClass::DiscreteOther,
@@ -351,6 +356,48 @@ mod tests {
         assert!(e.contains("--kernels fast") && !e.contains('\n'), "{e}");
         let e = "f64".parse::<Precision>().unwrap_err().0;
         assert!(e.contains("--precision f64"), "{e}");
+    }
+
+    #[test]
+    fn adapter_classes_from_type_vendor_and_name() {
+        use wgpu::DeviceType as D;
+        let c = AdapterClass::classify;
+        assert_eq!(
+            c(D::Cpu, 0x10005, "llvmpipe (LLVM 15.0.6, 256 bits)"),
+            AdapterClass::Software
+        );
+        assert_eq!(
+            c(D::DiscreteGpu, 0x10de, "NVIDIA H100 80GB HBM3"),
+            AdapterClass::DiscreteNvidia
+        );
+        assert_eq!(
+            c(D::DiscreteGpu, 0x1002, "AMD Radeon RX 7900 XTX"),
+            AdapterClass::DiscreteAmd
+        );
+        assert_eq!(
+            c(D::DiscreteGpu, 0x8086, "Intel(R) Arc(tm) A770"),
+            AdapterClass::DiscreteOther
+        );
+        assert_eq!(
+            c(D::IntegratedGpu, 0x8086, "Intel(R) UHD Graphics 770"),
+            AdapterClass::IntegratedIntel
+        );
+        assert_eq!(c(D::IntegratedGpu, 0, "Apple M2 Pro"), AdapterClass::Apple);
+        assert_eq!(
+            c(D::IntegratedGpu, 0x1002, "AMD Radeon 780M"),
+            AdapterClass::IntegratedOther
+        );
+        assert_eq!(
+            c(D::VirtualGpu, 0x1af4, "virgl"),
+            AdapterClass::IntegratedOther
+        );
+        // A software rasteriser reporting another type is still one.
+        assert_eq!(
+            c(D::Other, 0x1ae0, "SwiftShader Device (Subzero)"),
+            AdapterClass::Software
+        );
+        assert!(AdapterClass::Software.auto_subgroup());
+        assert!(!AdapterClass::DiscreteNvidia.auto_subgroup());
     }
 
     /// On the test adapter: auto resolves as `auto_family` says, an explicit family the
