@@ -186,7 +186,8 @@ fn bench_pipeline(a: &BenchArgs, backends: &[Backend]) -> bicmp::Result<()> {
     });
     let mut runs = Vec::new();
     for b in backends {
-        let r = bicmp::pipeline::bench::run(b, w.clone(), seq, size, a.repeat, policy)?;
+        let r =
+            bicmp::pipeline::bench::run(b, w.clone(), seq, size, a.repeat, policy, a.tune.load(b))?;
         r.print();
         runs.push(r.to_json());
     }

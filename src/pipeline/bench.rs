@@ -169,6 +169,7 @@ pub fn run(
     size: Size,
     repeat: usize,
     policy: crate::gpu::KernelPolicy,
+    tuning: Option<Arc<crate::tune::TuneTable>>,
 ) -> Result<PipelineBench> {
     if repeat == 0 {
         bail!("--repeat must be at least 1");
@@ -185,6 +186,7 @@ pub fn run(
     let mut cfg = PipelineConfig::new(backend.clone(), weights);
     cfg.size = size;
     cfg.compile.kernels = policy;
+    cfg.compile.tuning = tuning;
     let mut pipe: Option<Pipeline> = None;
     let mut bench = PipelineBench {
         device: backend.describe(),
