@@ -3,7 +3,6 @@
 use crate::common;
 use bicmp::events::{self, h5write, read_all, write};
 use common::*;
-use std::io::Write as _;
 use std::path::Path;
 use std::process::Command;
 
@@ -272,23 +271,9 @@ fn empty_window_gives_zeros_and_a_warning() {
     );
 }
 
+/// An HDF5 file of contiguous datasets `(path, type, shape, raw bytes)` at `p`.
 fn write_h5(p: &Path, sets: &[(&str, h5write::H5Type, Vec<u64>, Vec<u8>)]) {
-    let mut f = std::fs::File::create(p).unwrap();
-    f.write_all(&[0u8; h5write::SUPERBLOCK_SIZE as usize])
-        .unwrap();
-    let mut specs = Vec::new();
-    let mut addr = h5write::SUPERBLOCK_SIZE;
-    for (path, ty, shape, bytes) in sets {
-        f.write_all(bytes).unwrap();
-        specs.push(h5write::DatasetSpec {
-            path: path.to_string(),
-            dtype: *ty,
-            shape: shape.clone(),
-            addr,
-        });
-        addr += bytes.len() as u64;
-    }
-    h5write::finish(&mut f, &specs).unwrap();
+    std::fs::write(p, common::evfiles::h5(sets)).unwrap();
 }
 
 #[test]
