@@ -7,6 +7,29 @@ use crate::error::Result;
 use crate::gpu::Gpu;
 use std::sync::Arc;
 
+/// Most CPU threads [`set_threads`] accepts.
+pub const MAX_THREADS: usize = 1024;
+
+/// Set the number of CPU threads every CPU computation uses (the CPU backend's ops and
+/// gemm, the event representations, the frame warp): the global rayon pool, built once per
+/// process. Call it once at the program's edge (the CLI's `--threads`, the Python module's
+/// `set_threads`) before anything runs; without it the pool has one thread per core. Fails
+/// (one line) for 0, more than [`MAX_THREADS`], or when the pool already exists with another
+/// size.
+pub fn set_threads(n: usize) -> Result<()> {
+    if n == 0 || n > MAX_THREADS {
+        bail!("threads: {n} is out of range (1..={MAX_THREADS})");
+    }
+    match rayon::ThreadPoolBuilder::new().num_threads(n).build_global() {
+        Ok(()) => Ok(()),
+        Err(_) if rayon::current_num_threads() == n => Ok(()),
+        Err(_) => bail!(
+            "threads: the CPU thread pool already runs {} threads and cannot be resized to {n} in this process (set the threads before the first computation)",
+            rayon::current_num_threads()
+        ),
+    }
+}
+
 /// Where a graph runs.
 #[derive(Clone)]
 pub enum Backend {

@@ -13,6 +13,24 @@ use clap::{Args, Parser, Subcommand};
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
+    /// CPU threads for everything that runs on the CPU (the CPU backend, event
+    /// representations, frame warp; default: one per core).
+    #[arg(long, global = true, value_name = "N", value_parser = parse_threads)]
+    threads: Option<usize>,
+}
+
+fn parse_threads(s: &str) -> Result<usize, String> {
+    let n: usize = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("'{s}' is not a thread count"))?;
+    if n == 0 || n > bicmp::backend::MAX_THREADS {
+        return Err(format!(
+            "{n} is out of range (1..={})",
+            bicmp::backend::MAX_THREADS
+        ));
+    }
+    Ok(n)
 }
 
 #[derive(Subcommand)]
@@ -298,6 +316,13 @@ fn main() {
         }
         Err(e) => e.exit(),
     };
+    // The edge: the thread count goes to the global pool once, before anything runs.
+    if let Some(n) = cli.threads {
+        if let Err(e) = bicmp::backend::set_threads(n) {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    }
     if let Err(e) = run(cli) {
         eprintln!("error: {e}");
         std::process::exit(1);

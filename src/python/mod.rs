@@ -178,9 +178,17 @@ pub(crate) fn notice(py: Python<'_>, msg: Option<String>) -> PyResult<()> {
     Ok(())
 }
 
+/// `set_threads(n)`: the CPU threads of every computation in this process (the CLI's
+/// `--threads`); must come before the first computation, as the pool is built once.
+#[pyfunction]
+fn set_threads(py: Python<'_>, n: usize) -> PyResult<()> {
+    crate::backend::set_threads(n).map_err(|e| to_py(py, e))
+}
+
 #[pymodule]
 fn _bicmp(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(set_threads, m)?)?;
     events::register(m)?;
     frames::register(m)?;
     model::register(m)?;

@@ -22,6 +22,7 @@ from ._bicmp import (
     evaluate,
     read_events,
     represent,
+    set_threads,
     warp_frame,
 )
 
@@ -34,5 +35,6 @@ __all__ = [
     "evaluate",
     "read_events",
     "represent",
+    "set_threads",
     "warp_frame",
 ]

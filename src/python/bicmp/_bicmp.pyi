@@ -101,6 +101,12 @@ def evaluate(
     per_image entries carry the image's `index` (no file names).
     """
 
+def set_threads(n: int) -> None:
+    """The CPU threads of every computation in this process (the CLI's `--threads`; default:
+    one per core). Call it before the first computation: the thread pool is built once, and
+    a later call with another count raises ValueError, as does 0 or more than 1024.
+    """
+
 def convert_checkpoint(
     checkpoint: _PathLike,
     output: _PathLike,
