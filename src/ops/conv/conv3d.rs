@@ -153,6 +153,52 @@ mod tests {
         }
     }
 
+    /// The shifted-tap path (every stride-1 kernel with kd > 1) at odd sizes: non-cubic
+    /// kernels, no padding, padding wider than the kernel (output planes whose taps all read
+    /// padding: all zero), one input channel, batches, and bands of one row to one band.
+    #[test]
+    fn shifted_taps_match_naive_f64() {
+        let mut rng = crate::ops::Rng::new(5);
+        for &(n, cin, cout, [d, h, w], k, p) in &[
+            (2, 3, 5, [5, 7, 9], [3, 3, 3], 1),
+            (1, 1, 4, [4, 5, 3], [3, 2, 3], 0),
+            (1, 4, 3, [3, 6, 5], [2, 3, 1], 2),
+            (1, 2, 2, [1, 3, 4], [2, 2, 2], 2),
+            (2, 7, 9, [6, 4, 11], [3, 3, 3], 1),
+            (1, 5, 1, [2, 9, 2], [2, 1, 3], 1),
+            (1, 16, 17, [3, 4, 5], [3, 3, 3], 1),
+        ] {
+            let x = rng.tensor(&[n, cin, d, h, w], 1.0);
+            let wt = rng.tensor(&[cout, cin, k[0], k[1], k[2]], 1.0);
+            let want = naive(&x, &wt, 1, p);
+            let g = geo3(&x.shape, &wt.shape, 1, p).unwrap();
+            for target in [1, 300, 1 << 30] {
+                let mut y = vec![f32::NAN; n * cout * g.out_vox()];
+                super::super::conv_shifted_taps(&g, &x.data, &wt.data, &mut y, target);
+                let what = format_args!("k{k:?} p{p} band target {target}");
+                assert!(
+                    y.iter().all(|v| v.is_finite()),
+                    "{what}: output not written"
+                );
+                assert_near_f64(&y, &want, 1e-5, what);
+            }
+        }
+    }
+
+    /// Which layers take the shifted-tap path (the rest: banded im2col).
+    #[test]
+    fn shifted_taps_serve_the_wide_stride1_layers() {
+        let on = |cin: usize, cout: usize, k: usize, s: usize| {
+            let g = geo3(&[1, cin, 8, 9, 10], &[cout, cin, k, k, k], s, k / 2).unwrap();
+            super::super::shifted_taps(&g)
+        };
+        assert!(on(32, 32, 3, 1) && on(16, 16, 3, 1) && on(128, 128, 3, 1));
+        assert!(!on(8, 16, 3, 1) && !on(16, 8, 3, 1));
+        assert!(!on(32, 64, 3, 2) && !on(32, 32, 1, 1));
+        let g2 = crate::ops::conv::conv_geo(&[1, 64, 9, 10], &[64, 64, 3, 3], 4, [1; 3], [0, 1, 1]);
+        assert!(!super::super::shifted_taps(&g2.unwrap()));
+    }
+
     /// The weights are a graph constant, as in the model (packed when the program is
     /// compiled).
     fn case(x: &[usize], w: &[usize], op: Conv3d) -> Case {

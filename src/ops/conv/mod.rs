@@ -430,6 +430,26 @@ unsafe fn gemm_raw(
     b_rs: usize,
     par: gemm::Parallelism,
 ) {
+    gemm_raw_acc(dst, dst_rs, m, n, k, a, b, b_rs, false, par)
+}
+
+/// [`gemm_raw`], adding to `dst` (`dst += a b`) when `acc`, overwriting it otherwise.
+///
+/// # Safety
+/// As [`gemm_raw`]; with `acc`, `dst` must also be initialised (read).
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw_acc(
+    dst: *mut f32,
+    dst_rs: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    b_rs: usize,
+    acc: bool,
+    par: gemm::Parallelism,
+) {
     assert!(a.len() >= m * k && b.len() >= (k.max(1) - 1) * b_rs + n);
     gemm::gemm(
         m,
@@ -438,14 +458,14 @@ unsafe fn gemm_raw(
         dst,
         1,
         dst_rs as isize,
-        false,
+        acc,
         a.as_ptr(),
         1,
         k as isize,
         b.as_ptr(),
         1,
         b_rs as isize,
-        0.0,
+        if acc { 1.0 } else { 0.0 },
         1.0,
         false,
         false,
@@ -499,8 +519,24 @@ pub(crate) fn conv_cpu(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32]) {
     conv_cpu_banded(g, x, w, y, BAND_VALUES)
 }
 
-/// [`conv_cpu`] with bands of about `target` column-matrix values.
+/// Whether [`conv_cpu`] takes the shifted-tap path ([`conv_shifted_taps`]): stride-1 3-D
+/// convolutions with more than one tap along D (the aggregation's 3x3x3 layers) and
+/// `Cin * Cout >= 256`. Measured on the network's layers (benches/README.md, "3-D
+/// aggregation"): 10-25 % faster from 16->16 up to 128->128, slower for 8->16 and even for
+/// 16->8, where a GEMM of K = Cin per tap is too shallow. The 2-D convolutions and the
+/// strided and 1x1x1 ones keep the banded im2col.
+fn shifted_taps(g: &Geo) -> bool {
+    g.k[0] > 1 && g.s == [1; 3] && g.cin * g.cout >= SHIFTED_MIN_CIN_COUT
+}
+
+/// Smallest `Cin * Cout` of the shifted-tap path.
+const SHIFTED_MIN_CIN_COUT: usize = 256;
+
+/// [`conv_cpu`] with bands of about `target` column-matrix (or slab) values.
 fn conv_cpu_banded(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) {
+    if shifted_taps(g) {
+        return conv_shifted_taps(g, x, w, y, target);
+    }
     let (k, vin, vout) = (g.cin * g.taps(), g.cin * g.in_vox(), g.out_vox());
     for b in 0..g.n {
         let xb = &x[b * vin..(b + 1) * vin];
@@ -516,6 +552,127 @@ fn conv_cpu_banded(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) 
             target,
             direct,
             |r0, r1, col| im2col(g, xb, r0, r1, col),
+        );
+    }
+}
+
+/// Stride-1 convolution as a shifted-tap implicit GEMM, without a column matrix: the output
+/// is cut into bands of rows `y0..y1` of one output plane `z`; each band copies the input
+/// rows it reads into a zero-padded slab `[Cin, kd, rows + kh - 1, Wp]` (`Wp = W + 2 pw`:
+/// about 3x the band's input instead of im2col's `taps` x), then, for every tap `(a, b, c)`,
+/// multiplies `w[:, :, a, b, c]` (`[Cout, Cin]`) with the slab shifted by the tap — a
+/// strided view, no copy — adding into the band's `[Cout, rows * Wp]` accumulator, whose
+/// first `Wo` columns of each row are the output. Padding contributes exact zeros (the slab's
+/// zero border; taps whose input plane lies wholly in the padding are skipped), so only the
+/// summation order differs from im2col: taps outer, input channels inner (as the GPU
+/// kernels sum). Slab and accumulator together take about `target` values (L2).
+///
+/// (Measured against a channels-last slab that makes the `kw` taps along W one GEMM of
+/// `K = kw * Cin`: that was slower at every layer of the network, the transposing copy
+/// costing more than the fewer, deeper GEMMs save.)
+fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) {
+    let (cin, cout, taps) = (g.cin, g.cout, g.taps());
+    let [d, h, wi] = g.i;
+    let [kd, kh, kw] = g.k;
+    let [od, oh, ow] = g.o;
+    let [pd, ph, pw] = g.p;
+    let wp = wi + 2 * pw;
+    let (vin, vout) = (g.in_vox(), g.out_vox());
+    assert!(x.len() >= g.n * cin * vin && y.len() >= g.n * cout * vout);
+    if cout == 0 || vout == 0 || cin == 0 {
+        y[..g.n * cout * vout].fill(0.0);
+        return;
+    }
+    // The weight as one [Cout, Cin] matrix per tap.
+    let mut wt = vec![0f32; taps * cout * cin];
+    for co in 0..cout {
+        for ci in 0..cin {
+            for t in 0..taps {
+                wt[(t * cout + co) * cin + ci] = w[(co * cin + ci) * taps + t];
+            }
+        }
+    }
+    let per_row = (cin * kd + cout) * wp;
+    let fixed = cin * kd * (kh - 1) * wp;
+    let rows = (target.saturating_sub(fixed) / per_row).clamp(1, oh);
+    let bands = oh.div_ceil(rows);
+    for b in 0..g.n {
+        let xb = &x[b * cin * vin..(b + 1) * cin * vin];
+        let yp = SendPtr(y[b * cout * vout..(b + 1) * cout * vout].as_mut_ptr());
+        (0..od * bands).into_par_iter().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(slab, acc): &mut (Vec<f32>, Vec<f32>), bi| {
+                let (z, y0) = (bi / bands, (bi % bands) * rows);
+                let nr = rows.min(oh - y0);
+                let sr = nr + kh - 1;
+                let cs = kd * sr * wp;
+                slab.resize(cin * cs, 0.0);
+                // Input plane of depth tap a, if it is not padding.
+                let plane = |a: usize| (z + a).checked_sub(pd).filter(|&iz| iz < d);
+                for a in 0..kd {
+                    let iz = plane(a);
+                    for ci in 0..cin {
+                        let block = &mut slab[ci * cs + a * sr * wp..][..sr * wp];
+                        let Some(iz) = iz else {
+                            block.fill(0.0);
+                            continue;
+                        };
+                        let vol = &xb[ci * vin + iz * h * wi..][..h * wi];
+                        for (r, line) in block.chunks_exact_mut(wp).enumerate() {
+                            let Some(iy) = (y0 + r).checked_sub(ph).filter(|&iy| iy < h) else {
+                                line.fill(0.0);
+                                continue;
+                            };
+                            line[..pw].fill(0.0);
+                            line[pw + wi..].fill(0.0);
+                            line[pw..pw + wi].copy_from_slice(&vol[iy * wi..][..wi]);
+                        }
+                    }
+                }
+                let n = (nr - 1) * wp + ow;
+                acc.resize(cout * n, 0.0);
+                let mut first = true;
+                for t in 0..taps {
+                    let (a, bb, c) = (t / (kh * kw), (t / kw) % kh, t % kw);
+                    if plane(a).is_none() {
+                        continue; // the whole input plane of this tap is padding
+                    }
+                    let off = (a * sr + bb) * wp + c;
+                    // SAFETY: acc holds cout * n values (row stride n); the slab view starts
+                    // at off and its last read, (cin - 1) * cs + off + n - 1, lies inside the
+                    // slab because off + n <= kd * sr * wp = cs (checked by gemm_raw_acc).
+                    unsafe {
+                        gemm_raw_acc(
+                            acc.as_mut_ptr(),
+                            n,
+                            cout,
+                            n,
+                            cin,
+                            &wt[t * cout * cin..(t + 1) * cout * cin],
+                            &slab[off..],
+                            cs,
+                            !first,
+                            gemm::Parallelism::None,
+                        )
+                    };
+                    first = false;
+                }
+                if first {
+                    acc.fill(0.0);
+                }
+                let yp = yp;
+                for co in 0..cout {
+                    for r in 0..nr {
+                        let src = &acc[co * n + r * wp..][..ow];
+                        // SAFETY: bands write the disjoint rows (z, y0 + r) of every output
+                        // channel of this image; each row is ow values inside y.
+                        unsafe {
+                            let dst = yp.0.add(co * vout + (z * oh + y0 + r) * ow);
+                            std::ptr::copy_nonoverlapping(src.as_ptr(), dst, ow);
+                        }
+                    }
+                }
+            },
         );
     }
 }
