@@ -5,8 +5,9 @@
 //! InstanceNorm computes `y = act(IN(x) + residual)`, which covers every use in the network:
 //! the adapters' `LeakyReLU(IN(conv))`, the encoders' BasicBlock `IN(conv2(..)) + IN(ds(x))`
 //! (no activation) and the context encoder's `relu(IN(ds(x)) + y)`.
-//! CPU: per plane, mean and sum of squared deviations in f64 (two passes), the normalised value
-//! rounded once to f32, then `+ residual` and the activation in f32.
+//! CPU: per plane, mean and sum of squared deviations in f64 (one shifted read pass), then one
+//! pass writing `act(f32((x - mean) * rstd) + residual)`: the normalised value rounded once to
+//! f32, the residual and the activation in f32.
 //! GPU: `shaders/norm.wgsl`; each plane is split over `ceil(H*W / 4096)` workgroups (corrected
 //! two-pass per piece, pieces combined with Chan's formula in a finish pass), then one
 //! elementwise apply pass: two reads of x, one write.
@@ -93,17 +94,18 @@ impl Op for InstanceNorm {
             .enumerate()
             .for_each(|(p, y)| {
                 let xp = &x.data[p * hw..(p + 1) * hw];
-                let (mean, rstd) = plane_stats(xp);
-                // Plain loops without branches (vectorised), then the activation.
-                for (v, &xv) in y.iter_mut().zip(xp) {
-                    *v = ((xv as f64 - mean) * rstd) as f32;
-                }
-                if let Some(r) = res {
-                    for (v, &rv) in y.iter_mut().zip(&r[p * hw..(p + 1) * hw]) {
-                        *v += rv;
+                let rp = res.map(|r| &r[p * hw..(p + 1) * hw]);
+                let st = plane_stats(xp);
+                // One pass: normalise, + residual, activation; the activation chosen once
+                // outside the loop so the piecewise-linear ones vectorise.
+                match act {
+                    Act::None => apply_plane(y, xp, rp, st, |v| v),
+                    Act::Relu => apply_plane(y, xp, rp, st, |v| v.max(0.0)),
+                    Act::LeakyRelu(a) => {
+                        apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
                     }
+                    _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
                 }
-                act.apply_slice(y);
             });
     }
 
@@ -160,26 +162,67 @@ impl Op for InstanceNorm {
     }
 }
 
-/// Mean and 1/sqrt(biased variance + eps) of one plane, accumulated in f64 (two passes).
+/// `y = act(f32((x - mean) * rstd) + residual)` over one plane, in one pass.
+#[inline]
+fn apply_plane(
+    y: &mut [f32],
+    x: &[f32],
+    res: Option<&[f32]>,
+    (mean, rstd): (f64, f64),
+    act: impl Fn(f32) -> f32,
+) {
+    match res {
+        Some(r) => {
+            for ((v, &xv), &rv) in y.iter_mut().zip(x).zip(r) {
+                *v = act(((xv as f64 - mean) * rstd) as f32 + rv);
+            }
+        }
+        None => {
+            for (v, &xv) in y.iter_mut().zip(x) {
+                *v = act(((xv as f64 - mean) * rstd) as f32);
+            }
+        }
+    }
+}
+
+/// Mean and 1/sqrt(biased variance + eps) of one plane, in f64 and in one read of the plane:
+/// sums of `d = x - k` and `d^2` about a shift `k`, the mean of the first [`SHIFT_VALUES`]
+/// values (a value near the mean, so `sum d^2 - (sum d)^2 / n` does not cancel: the shifted
+/// form of the textbook one-pass variance). Against the exact two-pass f64 value the
+/// difference is a few f64 ulps (test `one_pass_stats_match_two_pass`).
 fn plane_stats(x: &[f32]) -> (f64, f64) {
     let n = x.len() as f64;
-    let mean = sum8(x, |v| v) / n;
-    let m2 = sum8(x, |v| (v - mean) * (v - mean));
+    let head = &x[..x.len().min(SHIFT_VALUES)];
+    let k = head.iter().map(|&v| v as f64).sum::<f64>() / head.len().max(1) as f64;
+    let (s1, s2) = sum8_shifted(x, k);
+    let mean = k + s1 / n;
+    let m2 = (s2 - s1 * s1 / n).max(0.0);
     (mean, 1.0 / (m2 / n + EPS as f64).sqrt())
 }
 
-/// `sum f(x_i)` in f64 with 8 independent accumulators (no serial dependency chain).
+/// Values the shift of [`plane_stats`] is taken from.
+const SHIFT_VALUES: usize = 64;
+
+/// `(sum d, sum d^2)` with `d = x_i - k` in f64, 8 independent accumulators each (no serial
+/// dependency chain).
 #[inline]
-fn sum8(x: &[f32], f: impl Fn(f64) -> f64) -> f64 {
-    let mut acc = [0f64; 8];
+fn sum8_shifted(x: &[f32], k: f64) -> (f64, f64) {
+    let (mut a1, mut a2) = ([0f64; 8], [0f64; 8]);
     let mut it = x.chunks_exact(8);
     for c in &mut it {
-        for k in 0..8 {
-            acc[k] += f(c[k] as f64);
+        for j in 0..8 {
+            let d = c[j] as f64 - k;
+            a1[j] += d;
+            a2[j] += d * d;
         }
     }
-    let tail: f64 = it.remainder().iter().map(|&v| f(v as f64)).sum();
-    acc.iter().sum::<f64>() + tail
+    let (mut t1, mut t2) = (0f64, 0f64);
+    for &v in it.remainder() {
+        let d = v as f64 - k;
+        t1 += d;
+        t2 += d * d;
+    }
+    (a1.iter().sum::<f64>() + t1, a2.iter().sum::<f64>() + t2)
 }
 
 /// Eval BatchNorm over dim 1 of `[N, C, ...]`: inputs x, weight, bias, running_mean,
@@ -419,6 +462,8 @@ mod tests {
             ([1, 5, 13, 11], 100.0, false, Act::LeakyRelu(0.1)),
             ([2, 2, 1, 2], 0.0, true, Act::Relu),
             ([1, 4, 64, 80], -3.0, true, Act::None),
+            ([1, 3, 31, 37], 1e3, true, Act::LeakyRelu(0.01)),
+            ([1, 2, 5, 3], -50.0, false, Act::Mish),
         ] {
             let mut x = rng.tensor(&shape, 1.0);
             x.data.iter_mut().for_each(|v| *v += offset);
@@ -436,6 +481,43 @@ mod tests {
             assert!(
                 err <= 2.5e-7 * max_ref,
                 "{shape:?}: {err:e} (max {max_ref})"
+            );
+        }
+    }
+
+    /// The one-pass shifted statistics against the exact two-pass f64 ones: planes with a mean
+    /// 1e4 times their spread (where an unshifted one-pass variance would lose every digit),
+    /// a trend (the shift from the first values is far from the mean), odd lengths shorter
+    /// and longer than the shift window, and a constant plane (variance 0, not negative).
+    #[test]
+    fn one_pass_stats_match_two_pass() {
+        let mut rng = Rng::new(8);
+        let two_pass = |x: &[f32]| {
+            let n = x.len() as f64;
+            let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+            let m2 = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>();
+            (mean, 1.0 / (m2 / n + EPS as f64).sqrt())
+        };
+        let mut planes: Vec<Vec<f32>> = Vec::new();
+        for len in [2, 9, 63, 65, 1001, 40_000] {
+            planes.push((0..len).map(|_| 1e4 + rng.sym(1.0)).collect());
+            planes.push((0..len).map(|i| i as f32 * 0.5 + rng.sym(3.0)).collect());
+            planes.push((0..len).map(|_| -2.0 + rng.sym(1e-3)).collect());
+        }
+        planes.push(vec![7.25; 300]);
+        for x in &planes {
+            let (m1, r1) = plane_stats(x);
+            let (m2, r2) = two_pass(x);
+            let scale = m2.abs().max(1.0 / r2);
+            assert!(
+                (m1 - m2).abs() <= 1e-13 * scale,
+                "{} values: mean {m1} vs {m2}",
+                x.len()
+            );
+            assert!(
+                (r1 - r2).abs() <= 1e-11 * r2,
+                "{} values: rstd {r1} vs {r2}",
+                x.len()
             );
         }
     }
