@@ -95,8 +95,15 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     fn kind(&self) -> &'static str;
     /// Output shapes from input shapes, or a message saying what does not fit.
     fn infer(&self, inputs: &[&[usize]]) -> std::result::Result<Vec<Vec<usize>>, String>;
-    /// CPU reference. `outputs` are allocated with the inferred shapes and zero-filled.
+    /// CPU reference. `outputs` are allocated with the inferred shapes and zero-filled (unless
+    /// [`Op::cpu_writes_all`]).
     fn cpu(&self, inputs: &[&Tensor], outputs: &mut [Tensor]);
+    /// Whether [`Op::cpu`] writes every value of every output, whatever they held: then the
+    /// CPU executor may hand it reused buffers with stale contents instead of zeros. Default
+    /// `false` (an op that accumulates into its outputs, or leaves some values untouched).
+    fn cpu_writes_all(&self) -> bool {
+        false
+    }
     /// Record the GPU dispatches of this op.
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()>;
     /// Scratch buffers (in f32 elements) the GPU path needs while this node runs.

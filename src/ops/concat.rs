@@ -123,6 +123,11 @@ impl Op for Concat {
             });
     }
 
+    /// Every output row is the concatenation (a slice) of input rows.
+    fn cpu_writes_all(&self) -> bool {
+        true
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let y = &io.outputs[0];
         let (outer, inner) = outer_inner(&y.shape, self.axis);
@@ -185,6 +190,11 @@ impl Op for Slice {
             .for_each(|(o, out)| {
                 out.copy_from_slice(&x.data[o * src_row + off..o * src_row + off + row])
             });
+    }
+
+    /// Every output row is the concatenation (a slice) of input rows.
+    fn cpu_writes_all(&self) -> bool {
+        true
     }
 
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {

@@ -109,6 +109,10 @@ impl Op for InstanceNorm {
             });
     }
 
+    fn cpu_writes_all(&self) -> bool {
+        true
+    }
+
     fn scratch(&self, inputs: &[&[usize]]) -> Vec<usize> {
         let x = inputs[0];
         let planes = x[0] * x[1];

@@ -103,6 +103,9 @@ impl Op for AvgPool2 {
                 }
             });
     }
+    fn cpu_writes_all(&self) -> bool {
+        true
+    }
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         dispatch(enc, io, "avgpool2", no_bilinear())
     }
@@ -135,6 +138,9 @@ impl Op for Upsample2Nearest {
                     }
                 }
             });
+    }
+    fn cpu_writes_all(&self) -> bool {
+        true
     }
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         dispatch(enc, io, "nearest2", no_bilinear())

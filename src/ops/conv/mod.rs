@@ -216,6 +216,12 @@ impl<T: ConvOp> Op for T {
         self.epi().apply_cpu(inputs, y, g.cout, g.out_vox());
     }
 
+    /// The direct convolutions overwrite every output (gemm without reading the destination);
+    /// the transposed one scatters into it.
+    fn cpu_writes_all(&self) -> bool {
+        !transposed::<T>()
+    }
+
     /// The weight packed for the GPU kernels ([`pack_weights`]).
     fn gpu_constant_layout(
         &self,
@@ -373,7 +379,11 @@ pub(crate) fn band_gemm(
     fill: impl Fn(usize, usize, &mut [f32]) + Sync,
 ) {
     let p = rows * row_len;
-    if cout == 0 || p == 0 || k == 0 {
+    if cout == 0 || p == 0 {
+        return;
+    }
+    if k == 0 {
+        y[..cout * p].fill(0.0); // an empty sum (the output may hold stale values)
         return;
     }
     assert!(y.len() >= cout * p && w.len() >= cout * k);
