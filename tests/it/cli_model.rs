@@ -422,3 +422,25 @@ fn kernel_policy_bad_inputs() {
     );
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `--threads N`, a flag of every command (before or after the subcommand), sets the CPU
+/// thread pool; 0, too many and non-numbers are one-line errors.
+#[test]
+fn threads_flag_sets_the_pool() {
+    let (code, out, err) = bicmp_env(&["--threads", "3", "info"], &[]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("cpu backend: 3 threads"), "{out}");
+    let (code, out, err) = bicmp_env(&["info", "--threads", "1"], &[]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("cpu backend: 1 threads"), "{out}");
+    for (n, want) in [
+        ("0", "out of range"),
+        ("5000", "out of range"),
+        ("two", "not a thread count"),
+    ] {
+        let (code, _, err) = bicmp_env(&["--threads", n, "info"], &[]);
+        assert_ne!(code, 0, "--threads {n}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.starts_with("error:") && err.contains(want), "{err}");
+    }
+}

@@ -3,6 +3,10 @@
 //! results are bit-exact only on the same CPU kernels (the gemm crate picks them by CPU
 //! features) and the same software Vulkan device. CI runs on the machine kind they were
 //! recorded on.
+//!
+//! When the numerics change on purpose, rerun the tests that check digests with
+//! `BICMP_RECORD_DIGESTS=1` on the recorded machine kind: every mismatching digest is then
+//! written into reference.json (and printed) instead of failing; review the diff and commit it.
 #![allow(dead_code)]
 
 use sha2::{Digest, Sha256};
@@ -85,6 +89,9 @@ pub fn assert_some_files_match(set: &str, dir: &Path, prefix: Option<&str>) {
     assert!(!files.is_empty());
     for (name, want) in files {
         let got = sha_file(&dir.join(name));
+        if got != want.as_str().unwrap() && record(set, name, want.as_str().unwrap(), &got) {
+            continue;
+        }
         assert_eq!(
             got,
             want.as_str().unwrap(),
@@ -92,4 +99,29 @@ pub fn assert_some_files_match(set: &str, dir: &Path, prefix: Option<&str>) {
             dir.join(name).display()
         );
     }
+}
+
+/// With `BICMP_RECORD_DIGESTS` set: replace the digest `old` of `key` in the object `set` of
+/// reference.json by `new` (a textual edit: the file keeps its layout) and say so (true);
+/// without it: false (the caller asserts).
+pub fn record(set: &str, key: &str, old: &str, new: &str) -> bool {
+    if std::env::var_os("BICMP_RECORD_DIGESTS").is_none() {
+        return false;
+    }
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pipeline/reference.json");
+    let mut text = std::fs::read_to_string(&p).unwrap();
+    let at = text
+        .find(&format!("\"{set}\": {{"))
+        .unwrap_or_else(|| panic!("reference.json: no object {set}"));
+    let entry = format!("\"{key}\": \"{old}\"");
+    let i = at
+        + text[at..]
+            .find(&entry)
+            .unwrap_or_else(|| panic!("reference.json: no {entry} in {set}"));
+    text.replace_range(i..i + entry.len(), &format!("\"{key}\": \"{new}\""));
+    std::fs::write(&p, text).unwrap();
+    eprintln!("recorded {set}.{key} = {new}");
+    true
 }

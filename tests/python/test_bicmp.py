@@ -958,3 +958,11 @@ def test_typed_stubs_ship_and_match_the_module(tmp_path):
     assert 'Revealed type is "numpy.ndarray[' in r.stdout and "floating[numpy._typing._nbit_base._32Bit]" in r.stdout, r.stdout
     assert 'Argument 2 to "represent" has incompatible type "str"; expected "int"' in r.stdout, r.stdout
     assert "Found 1 error" in r.stdout, r.stdout
+
+
+def test_set_threads_refuses_bad_counts():
+    # 0 and more than 1024 are refused before the thread pool is touched (whatever other
+    # tests already ran), with the CLI's one-line message.
+    for n in (0, 5000):
+        with pytest.raises(ValueError, match=r"^threads: \d+ is out of range \(1\.\.=1024\)$"):
+            bicmp.set_threads(n)
