@@ -42,13 +42,16 @@ pub struct CpuRun {
     pub node_seconds: Vec<f64>,
 }
 
+/// The per-node callback of [`run`].
+pub type Observe<'a> = Option<&'a mut dyn FnMut(usize, &[(TensorId, &Tensor)])>;
+
 /// Run the graph on the CPU. `observe(node_index, outputs)` is called after every node (debug
 /// dumps); tensors in `keep` and the graph outputs are returned.
 pub fn run(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
     keep: &[TensorId],
-    observe: Option<&mut dyn FnMut(usize, &[(TensorId, &Tensor)])>,
+    observe: Observe<'_>,
 ) -> Result<CpuRun> {
     run_pooled(g, inputs, keep, observe, POOL_MIN_BYTES)
 }
@@ -58,7 +61,7 @@ fn run_pooled(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
     keep: &[TensorId],
-    mut observe: Option<&mut dyn FnMut(usize, &[(TensorId, &Tensor)])>,
+    mut observe: Observe<'_>,
     pool_min: u64,
 ) -> Result<CpuRun> {
     let last = last_uses(g, keep);
