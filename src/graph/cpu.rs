@@ -1,7 +1,7 @@
 //! CPU executor: runs every node's reference implementation in order, freeing each value after
 //! its last reader (the same lifetimes as the GPU memory plan).
 
-use super::{Graph, TensorId, TensorKind};
+use super::{Graph, Prepared, TensorId, TensorKind};
 use crate::bail;
 use crate::error::Result;
 use crate::tensor::Tensor;
@@ -33,10 +33,12 @@ pub struct CpuRun {
 }
 
 /// Run the graph on the CPU. `observe(node_index, outputs)` is called after every node (debug
-/// dumps); tensors in `keep` and the graph outputs are returned.
+/// dumps); tensors in `keep` and the graph outputs are returned. `prepared[node]`: what the
+/// node's op prepared at compile time ([`super::Op::cpu_prepare`]; empty: nothing).
 pub fn run(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
+    prepared: &[Option<Prepared>],
     keep: &[TensorId],
     mut observe: Option<&mut dyn FnMut(usize, &[(TensorId, &Tensor)])>,
 ) -> Result<CpuRun> {
@@ -72,7 +74,10 @@ pub fn run(
                         .expect("graph order: value read before it was produced"),
                 })
                 .collect();
-            node.op.cpu(&ins, &mut outs);
+            match prepared.get(ni).and_then(Option::as_ref) {
+                Some(p) => node.op.cpu_prepared(&ins, p, &mut outs),
+                None => node.op.cpu(&ins, &mut outs),
+            }
         }
         node_seconds.push(t0.elapsed().as_secs_f64());
         for (&o, t) in node.outputs.iter().zip(outs) {

@@ -17,6 +17,10 @@ pub use crate::backend::Backend;
 pub use program::{CompileOptions, Program, ProgramStats};
 pub use record::Encoder;
 
+/// What an op derived from its constant inputs when a CPU program was compiled
+/// ([`Op::cpu_prepare`]), handed back to it on every run ([`Op::cpu_prepared`]).
+pub type Prepared = Arc<dyn std::any::Any + Send + Sync>;
+
 use crate::bail;
 use crate::error::Result;
 use crate::tensor::{shape_str, Tensor};
@@ -113,6 +117,22 @@ pub trait Op: Send + Sync + std::fmt::Debug {
         _gpu: &crate::gpu::Gpu,
     ) -> Option<(String, Vec<f32>)> {
         None
+    }
+    /// CPU only: data derived once, when the program is compiled, from the inputs that are
+    /// graph constants (`constants[i]` is `Some` for those; `shapes` are every input's), e.g.
+    /// transformed convolution weights. `None` (the default): the node runs [`Op::cpu`].
+    /// Skipped when `CompileOptions::cpu_prepare` is false.
+    fn cpu_prepare(
+        &self,
+        _constants: &[Option<&Tensor>],
+        _shapes: &[&[usize]],
+    ) -> Option<Prepared> {
+        None
+    }
+    /// CPU only: the run of a node whose [`Op::cpu_prepare`] returned `prepared`; the same
+    /// contract as [`Op::cpu`] (which it defaults to), the constants still among `inputs`.
+    fn cpu_prepared(&self, inputs: &[&Tensor], _prepared: &Prepared, outputs: &mut [Tensor]) {
+        self.cpu(inputs, outputs)
     }
     /// Multiply-accumulate count (for benchmarks and the cost report).
     fn macs(&self, _inputs: &[&[usize]], _outputs: &[&[usize]]) -> u64 {

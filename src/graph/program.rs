@@ -25,6 +25,10 @@ pub struct CompileOptions {
     /// GPU only: the kernel family and precision (resolved on the adapter when compiling; a
     /// policy it cannot run is an error). The CPU backend ignores it.
     pub kernels: crate::gpu::KernelPolicy,
+    /// CPU only: let ops derive data from their constants once, at compile time, and run
+    /// their fast paths on it ([`super::Op::cpu_prepare`]: the Winograd convolutions); false:
+    /// every op runs its reference path (the direct convolutions; before/after measurements).
+    pub cpu_prepare: bool,
 }
 
 impl Default for CompileOptions {
@@ -35,6 +39,7 @@ impl Default for CompileOptions {
             keep: Vec::new(),
             max_arena_bytes: None,
             kernels: Default::default(),
+            cpu_prepare: true,
         }
     }
 }
@@ -56,10 +61,32 @@ pub struct ProgramStats {
 enum Inner {
     Cpu {
         inputs: HashMap<TensorId, Tensor>,
+        /// Per node: what its op prepared at compile time.
+        prepared: Vec<Option<super::Prepared>>,
         values: HashMap<TensorId, Tensor>,
         peak: u64,
     },
     Gpu(GpuProgram),
+}
+
+/// Every node's [`super::Op::cpu_prepare`] on its constant inputs.
+fn cpu_prepare(graph: &Graph) -> Vec<Option<super::Prepared>> {
+    graph
+        .nodes
+        .iter()
+        .map(|n| {
+            let consts: Vec<Option<&Tensor>> = n
+                .inputs
+                .iter()
+                .map(|&i| match &graph.tensors[i.idx()].kind {
+                    TensorKind::Constant(c) => Some(c.as_ref()),
+                    _ => None,
+                })
+                .collect();
+            let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| graph.shape(i)).collect();
+            n.op.cpu_prepare(&consts, &shapes)
+        })
+        .collect()
 }
 
 pub struct Program {
@@ -73,6 +100,11 @@ impl Program {
         let inner = match backend {
             Backend::Cpu => Inner::Cpu {
                 inputs: HashMap::new(),
+                prepared: if opts.cpu_prepare {
+                    cpu_prepare(&graph)
+                } else {
+                    Vec::new()
+                },
                 values: HashMap::new(),
                 peak: 0,
             },
@@ -128,13 +160,14 @@ impl Program {
     ) -> Result<Vec<f64>> {
         let Inner::Cpu {
             inputs,
+            prepared,
             values,
             peak,
         } = &mut self.inner
         else {
             bail!("internal: a CPU run of a GPU program");
         };
-        let r = super::cpu::run(&self.graph, inputs, &self.keep, observe)?;
+        let r = super::cpu::run(&self.graph, inputs, prepared, &self.keep, observe)?;
         *values = r.values;
         *peak = r.peak_bytes;
         Ok(r.node_seconds)

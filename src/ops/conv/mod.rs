@@ -19,6 +19,7 @@
 mod conv2d;
 mod conv3d;
 mod convt3d;
+pub(crate) mod winograd;
 
 pub use conv2d::Conv2d;
 pub use conv3d::Conv3d;
@@ -29,7 +30,7 @@ pub(crate) use conv3d::geo3;
 use super::Act;
 use crate::error::Result;
 use crate::gpu::{grid, Gpu, Kernel, Kernels, Params};
-use crate::graph::{BufRef, Encoder, GpuIo, Op};
+use crate::graph::{BufRef, Encoder, GpuIo, Op, Prepared};
 use crate::tensor::shape_str;
 use crate::{bail, Tensor};
 use rayon::prelude::*;
@@ -214,6 +215,38 @@ impl<T: ConvOp> Op for T {
             conv_cpu(&g, x, w, y);
         }
         self.epi().apply_cpu(inputs, y, g.cout, g.out_vox());
+    }
+
+    /// 2-D stride-1 3x3, 1x5 and 5x1 convolutions with constant weights: the weights
+    /// transformed for the Winograd path the policy picks ([`winograd::choose`]).
+    fn cpu_prepare(&self, constants: &[Option<&Tensor>], shapes: &[&[usize]]) -> Option<Prepared> {
+        if T::RANK != 4 || transposed::<T>() || shapes.len() < 2 {
+            return None;
+        }
+        let w = constants.get(1).copied().flatten()?;
+        let g = self.geo(shapes[0], shapes[1]).ok()?;
+        let kind = winograd::choose(&g)?;
+        Some(std::sync::Arc::new(winograd::transform_weights(
+            kind, &w.data, g.cout, g.cin,
+        )))
+    }
+
+    fn cpu_prepared(&self, inputs: &[&Tensor], prepared: &Prepared, outputs: &mut [Tensor]) {
+        let g = self
+            .geo(&inputs[0].shape, &inputs[1].shape)
+            .expect("shapes checked at graph build");
+        let Some(ww) = prepared.downcast_ref::<winograd::WinoWeights>() else {
+            return self.cpu(inputs, outputs);
+        };
+        let epi = self.epi();
+        let e = winograd::Epi {
+            bias: epi.bias.then(|| inputs[2].data.as_slice()),
+            res: epi
+                .residual
+                .then(|| inputs[2 + epi.bias as usize].data.as_slice()),
+            act: epi.act,
+        };
+        winograd::conv(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
     }
 
     /// The weight packed for the GPU kernels ([`pack_weights`]).

@@ -1,0 +1,696 @@
+//! Winograd (Toom-Cook) convolution for the CPU backend: fewer multiplies for the stride-1
+//! 2-D convolutions.
+//!
+//! A transform `F(m, r)` along one axis computes `m` outputs of an `r`-tap correlation from
+//! `alpha = m + r - 1` inputs with `alpha` multiplies instead of `m r`. Two axes compose:
+//! `F(mh x mw, rh x rw)` on tiles of `mh x mw` outputs. A convolution then runs as
+//! - the weights transformed once when the program is compiled (`Op::cpu_prepare`):
+//!   `U[xi, co, ci] = (Gh w[co, ci] Gw^T)[xi]` for the `alpha_h alpha_w` positions `xi`,
+//!   computed in f64 and rounded once ([`WinoWeights`]);
+//! - per block of tiles, in parallel: the input tiles transformed into
+//!   `V[xi, ci, t] = (BTh d[ci, t] BTw^T)[xi]`, one GEMM per position
+//!   `M[xi] = U[xi] [Cout, Cin] x V[xi] [Cin, tiles]` (the `gemm` crate, single-threaded as in
+//!   [`super::band_gemm`]), then the inverse transform `Y = ATh M ATw^T` fused with the
+//!   epilogue (bias, residual, activation), written straight into the output. A block holds
+//!   about [`BLOCK_VALUES`] values of `V` and `M`, so they stay in the core's cache.
+//!
+//! Transforms ([`Kind`]): `F(2x2,3x3)` (alpha 4, points 0, 1, -1, inf), `F(4x4,3x3)` (alpha
+//! 6, points 0, 1, -1, 1/2, -2, inf: the set of the five measured in the tests that gave the
+//! smallest error), and the 1-D `F(4,5)` along W for the 1x5 layers and along H for the 5x1
+//! layers (alpha 8, points 0, 1, -1, 1/2, -1/2, 2, -2, inf). The matrices come from the points
+//! (Lagrange basis, [`Axis::new`]) at compile time; the `1/f_j` factors of the basis go into
+//! `G` (the weights, exact in f64), so `BT` and `AT` hold small integers and powers of two.
+//!
+//! The policy ([`choose`]) is fixed from measurements on the 2-vCPU AMD EPYC development
+//! machine (`benches/README.md`, "Winograd convolutions"): stride-1, dilation-1 3x3 layers
+//! take `F(4x4,3x3)` when `Cin` and `Cout` are at least [`MIN_CHANNELS`] (narrower layers are
+//! bound by the transforms, not the multiplies), 1x5 / 5x1 layers take the 1-D `F(4,5)`;
+//! everything else (strided, 7x7, 1x1, 3-D) keeps the direct path. `CompileOptions::
+//! cpu_prepare = false` (`bicmp --cpu-direct`) turns the whole thing off.
+
+use super::Geo;
+use crate::ops::Act;
+use rayon::prelude::*;
+
+/// Target f32 values of one block's transformed input and products (1 MiB).
+pub(crate) const BLOCK_VALUES: usize = 1 << 18;
+/// Fewest tiles per block (the GEMMs' N).
+const MIN_TILES: usize = 32;
+/// Layers narrower than this (in Cin or Cout) keep the direct path.
+pub(crate) const MIN_CHANNELS: usize = 16;
+
+/// One axis of a transform `F(M, r)`, `A = M + r - 1` points: `A - 1` finite ones and
+/// infinity. `bt` (input), `at` (output) in f32, `g` (weights, `r <= 8` taps) in f64.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Axis<const A: usize, const M: usize> {
+    pub r: usize,
+    pub bt: [[f32; A]; A],
+    pub at: [[f32; A]; M],
+    pub g: [[f64; 8]; A],
+}
+
+impl<const A: usize, const M: usize> Axis<A, M> {
+    /// The transform of the points `pts[..A - 1]` and infinity (`pts[A - 1]` is unused).
+    ///
+    /// Toom-Cook by the transposition principle: the linear convolution `c = a * g` (`a` of
+    /// `M` values) is `c = C ((Ae a) . (Ge g))` with `Ae`, `Ge` evaluating at the points
+    /// (infinity: the leading coefficient) and `C` interpolating in the Lagrange basis
+    /// `prod_{l != j} (x - p_l) / f_j` (infinity: `prod_l (x - p_l)`); its transpose is the
+    /// correlation `y_i = sum_k d_{i+k} g_k = (Ae^T ((Ge g) . (C^T d)))_i`. So `AT = Ae^T`,
+    /// `BT = C^T` without the `1/f_j`, which go into `G`.
+    pub const fn new(pts: [f64; A]) -> Self {
+        let n = A - 1;
+        let r = A - M + 1;
+        let mut bt = [[0f32; A]; A];
+        let mut at = [[0f32; A]; M];
+        let mut g = [[0f64; 8]; A];
+        let mut j = 0;
+        while j < A {
+            // coefficients of prod_{l != j, l < n} (x - p_l) (j == n: the full product)
+            let mut poly = [0f64; A];
+            poly[0] = 1.0;
+            let mut deg = 0;
+            let mut f = 1.0;
+            let mut l = 0;
+            while l < n {
+                if l != j {
+                    // poly *= (x - p_l)
+                    let mut i = deg + 1;
+                    while i > 0 {
+                        poly[i] = poly[i - 1] - pts[l] * poly[i];
+                        i -= 1;
+                    }
+                    poly[0] = -pts[l] * poly[0];
+                    deg += 1;
+                    if j < n {
+                        f *= pts[j] - pts[l];
+                    }
+                }
+                l += 1;
+            }
+            let mut i = 0;
+            while i < A {
+                bt[j][i] = poly[i] as f32;
+                i += 1;
+            }
+            let mut k = 0;
+            while k < r {
+                g[j][k] = if j < n {
+                    pow(pts[j], k) / f
+                } else if k == r - 1 {
+                    1.0
+                } else {
+                    0.0
+                };
+                k += 1;
+            }
+            let mut i = 0;
+            while i < M {
+                at[i][j] = if j < n {
+                    pow(pts[j], i) as f32
+                } else if i == M - 1 {
+                    1.0
+                } else {
+                    0.0
+                };
+                i += 1;
+            }
+            j += 1;
+        }
+        Axis { r, bt, at, g }
+    }
+}
+
+const fn pow(x: f64, k: usize) -> f64 {
+    let mut v = 1.0;
+    let mut i = 0;
+    while i < k {
+        v *= x;
+        i += 1;
+    }
+    v
+}
+
+/// An axis with a transform known at compile time (so that its zeros and ones fold away).
+pub(crate) trait AxisT<const A: usize, const M: usize> {
+    const AX: Axis<A, M>;
+}
+
+/// No transform (the other axis of a 1-D one): one tap, one output.
+pub(crate) struct Id;
+impl AxisT<1, 1> for Id {
+    const AX: Axis<1, 1> = Axis::new([0.0]);
+}
+/// F(2, 3): points 0, 1, -1, inf.
+pub(crate) struct F23;
+impl AxisT<4, 2> for F23 {
+    const AX: Axis<4, 2> = Axis::new([0.0, 1.0, -1.0, 0.0]);
+}
+/// F(4, 3): points 0, 1, -1, 1/2, -2, inf.
+pub(crate) struct F43;
+impl AxisT<6, 4> for F43 {
+    const AX: Axis<6, 4> = Axis::new(F43_POINTS);
+}
+pub(crate) const F43_POINTS: [f64; 6] = [0.0, 1.0, -1.0, 0.5, -2.0, 0.0];
+/// F(4, 5): points 0, 1, -1, 1/2, -1/2, 2, -2, inf.
+pub(crate) struct F45;
+impl AxisT<8, 4> for F45 {
+    const AX: Axis<8, 4> = Axis::new([0.0, 1.0, -1.0, 0.5, -0.5, 2.0, -2.0, 0.0]);
+}
+
+/// The transforms the CPU path has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Kind {
+    /// F(2x2, 3x3).
+    F2x2,
+    /// F(4x4, 3x3).
+    F4x4,
+    /// F(4, 5) along W (1x5 kernels).
+    F4W,
+    /// F(4, 5) along H (5x1 kernels).
+    F4H,
+}
+
+impl Kind {
+    /// (alpha_h, alpha_w).
+    pub fn alpha(self) -> (usize, usize) {
+        match self {
+            Kind::F2x2 => (4, 4),
+            Kind::F4x4 => (6, 6),
+            Kind::F4W => (1, 8),
+            Kind::F4H => (8, 1),
+        }
+    }
+    /// The kernel (kh, kw) it computes.
+    pub fn kernel(self) -> (usize, usize) {
+        match self {
+            Kind::F2x2 | Kind::F4x4 => (3, 3),
+            Kind::F4W => (1, 5),
+            Kind::F4H => (5, 1),
+        }
+    }
+    /// Whether it can compute the convolution `g`: 2-D, stride 1, its kernel.
+    pub fn fits(self, g: &Geo) -> bool {
+        let (kh, kw) = self.kernel();
+        g.i[0] == 1 && g.k == [1, kh, kw] && g.s == [1; 3] && g.p[0] == 0
+    }
+}
+
+/// The measured policy (module docs): the transform for the convolution `g`, or `None` for the
+/// direct path.
+pub(crate) fn choose(g: &Geo) -> Option<Kind> {
+    if g.cin < MIN_CHANNELS || g.cout < MIN_CHANNELS {
+        return None;
+    }
+    [Kind::F4x4, Kind::F4W, Kind::F4H]
+        .into_iter()
+        .find(|k| k.fits(g))
+}
+
+/// Weights transformed for one [`Kind`]: `u[(xi * cout + co) * cin + ci]`.
+#[derive(Debug)]
+pub(crate) struct WinoWeights {
+    pub kind: Kind,
+    pub cout: usize,
+    pub cin: usize,
+    pub u: Vec<f32>,
+}
+
+/// Transform `w [Cout, Cin, kh, kw]` for `kind` (f64, rounded once).
+pub(crate) fn transform_weights(kind: Kind, w: &[f32], cout: usize, cin: usize) -> WinoWeights {
+    fn go<const AH: usize, const MH: usize, const AW: usize, const MW: usize>(
+        ah: &Axis<AH, MH>,
+        aw: &Axis<AW, MW>,
+        w: &[f32],
+        cout: usize,
+        cin: usize,
+    ) -> Vec<f32> {
+        let (rh, rw) = (ah.r, aw.r);
+        let mut u = vec![0f32; AH * AW * cout * cin];
+        for co in 0..cout {
+            for ci in 0..cin {
+                let k = &w[(co * cin + ci) * rh * rw..][..rh * rw];
+                // t = Gh k  [AH, rw]
+                let mut t = [[0f64; 8]; AH];
+                for (a, ta) in t.iter_mut().enumerate() {
+                    for (l, tv) in ta.iter_mut().enumerate().take(rw) {
+                        *tv = (0..rh).map(|i| ah.g[a][i] * k[i * rw + l] as f64).sum();
+                    }
+                }
+                for a in 0..AH {
+                    for b in 0..AW {
+                        let v: f64 = (0..rw).map(|l| t[a][l] * aw.g[b][l]).sum();
+                        u[((a * AW + b) * cout + co) * cin + ci] = v as f32;
+                    }
+                }
+            }
+        }
+        u
+    }
+    let u = match kind {
+        Kind::F2x2 => go(&F23::AX, &F23::AX, w, cout, cin),
+        Kind::F4x4 => go(&F43::AX, &F43::AX, w, cout, cin),
+        Kind::F4W => go(&Id::AX, &F45::AX, w, cout, cin),
+        Kind::F4H => go(&F45::AX, &Id::AX, w, cout, cin),
+    };
+    WinoWeights { kind, cout, cin, u }
+}
+
+/// The epilogue's operands.
+#[derive(Clone, Copy)]
+pub(crate) struct Epi<'a> {
+    pub bias: Option<&'a [f32]>,
+    pub res: Option<&'a [f32]>,
+    pub act: Act,
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+/// `y = act(conv(x, w) + bias + residual)` for every image of `g` with the transformed
+/// weights `ww` (`ww.kind.fits(g)`, its channels those of `g`).
+pub(crate) fn conv(g: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
+    let (ah, aw) = ww.kind.alpha();
+    let block = (BLOCK_VALUES / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
+    conv_blocked(g, x, ww, epi, y, block)
+}
+
+/// [`conv`] with blocks of `block` tiles (tiles run over every image, row by row).
+pub(crate) fn conv_blocked(
+    g: &Geo,
+    x: &[f32],
+    ww: &WinoWeights,
+    epi: Epi<'_>,
+    y: &mut [f32],
+    block: usize,
+) {
+    assert!(ww.kind.fits(g) && ww.cin == g.cin && ww.cout == g.cout);
+    match ww.kind {
+        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, x, &ww.u, epi, y, block),
+        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, x, &ww.u, epi, y, block),
+        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, x, &ww.u, epi, y, block),
+        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, x, &ww.u, epi, y, block),
+    }
+}
+
+fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>(
+    g: &Geo,
+    x: &[f32],
+    u: &[f32],
+    epi: Epi<'_>,
+    y: &mut [f32],
+    block: usize,
+) where
+    H: AxisT<AH, MH>,
+    W: AxisT<AW, MW>,
+{
+    let (n, cin, cout) = (g.n, g.cin, g.cout);
+    let [_, h, w] = g.i;
+    let [_, ho, wo] = g.o;
+    let (ph, pw) = (g.p[1] as isize, g.p[2] as isize);
+    let a2 = AH * AW;
+    let (th, tw) = (ho.div_ceil(MH), wo.div_ceil(MW));
+    let per_img = th * tw;
+    let total = n * per_img;
+    if total == 0 || cout == 0 {
+        return;
+    }
+    assert!(x.len() >= n * cin * h * w && y.len() >= n * cout * ho * wo);
+    assert!(u.len() >= a2 * cout * cin);
+    assert!(epi.bias.is_none_or(|b| b.len() >= cout));
+    assert!(epi.res.is_none_or(|r| r.len() >= n * cout * ho * wo));
+    let block = block.clamp(1, total);
+    let yp = SendPtr(y.as_mut_ptr());
+    (0..total.div_ceil(block)).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(v, m): &mut (Vec<f32>, Vec<f32>), bi| {
+            let (t0, t1) = (bi * block, ((bi + 1) * block).min(total));
+            let nt = t1 - t0;
+            v.resize(a2 * cin * nt, 0.0);
+            m.resize(a2 * cout * nt, 0.0);
+            // 1. input transform: V[xi, ci, t]
+            for ci in 0..cin {
+                for (tl, t) in (t0..t1).enumerate() {
+                    let (b, r) = (t / per_img, t % per_img);
+                    let (ty, tx) = (r / tw, r % tw);
+                    let plane = &x[(b * cin + ci) * h * w..][..h * w];
+                    let iy0 = (ty * MH) as isize - ph;
+                    let ix0 = (tx * MW) as isize - pw;
+                    let mut d = [[0f32; AW]; AH];
+                    if iy0 >= 0 && ix0 >= 0 && iy0 as usize + AH <= h && ix0 as usize + AW <= w {
+                        let (iy0, ix0) = (iy0 as usize, ix0 as usize);
+                        for (i, di) in d.iter_mut().enumerate() {
+                            di.copy_from_slice(&plane[(iy0 + i) * w + ix0..][..AW]);
+                        }
+                    } else {
+                        for (i, di) in d.iter_mut().enumerate() {
+                            let iy = iy0 + i as isize;
+                            if iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            let row = &plane[iy as usize * w..][..w];
+                            for (j, dv) in di.iter_mut().enumerate() {
+                                let ix = ix0 + j as isize;
+                                if ix >= 0 && ix < w as isize {
+                                    *dv = row[ix as usize];
+                                }
+                            }
+                        }
+                    }
+                    // tmp = BTh d, then V = tmp BTw^T
+                    let mut tmp = [[0f32; AW]; AH];
+                    for a in 0..AH {
+                        for i in 0..AH {
+                            let c = H::AX.bt[a][i];
+                            if c != 0.0 {
+                                for j in 0..AW {
+                                    tmp[a][j] += c * d[i][j];
+                                }
+                            }
+                        }
+                    }
+                    for a in 0..AH {
+                        for bb in 0..AW {
+                            let mut s = 0f32;
+                            for j in 0..AW {
+                                let c = W::AX.bt[bb][j];
+                                if c != 0.0 {
+                                    s += c * tmp[a][j];
+                                }
+                            }
+                            v[((a * AW + bb) * cin + ci) * nt + tl] = s;
+                        }
+                    }
+                }
+            }
+            // 2. one GEMM per position: M[xi] = U[xi] x V[xi]
+            for xi in 0..a2 {
+                // SAFETY: m holds a2 * cout * nt values, written at [xi * cout * nt, ..) with
+                // row stride nt; u and v are bounds-checked by gemm_raw.
+                unsafe {
+                    super::gemm_raw(
+                        m.as_mut_ptr().add(xi * cout * nt),
+                        nt,
+                        cout,
+                        nt,
+                        cin,
+                        &u[xi * cout * cin..(xi + 1) * cout * cin],
+                        &v[xi * cin * nt..(xi + 1) * cin * nt],
+                        nt,
+                        gemm::Parallelism::None,
+                    )
+                };
+            }
+            // 3. inverse transform + epilogue, straight into y
+            let yp = yp;
+            for co in 0..cout {
+                let bias = epi.bias.map_or(0.0, |b| b[co]);
+                for (tl, t) in (t0..t1).enumerate() {
+                    let (b, r) = (t / per_img, t % per_img);
+                    let (ty, tx) = (r / tw, r % tw);
+                    let mut mt = [[0f32; AW]; AH];
+                    for (a, ma) in mt.iter_mut().enumerate() {
+                        for (bb, mv) in ma.iter_mut().enumerate() {
+                            *mv = m[((a * AW + bb) * cout + co) * nt + tl];
+                        }
+                    }
+                    // tmp = ATh mt [MH, AW], out = tmp ATw^T [MH, MW]
+                    let mut tmp = [[0f32; AW]; MH];
+                    for p in 0..MH {
+                        for a in 0..AH {
+                            let c = H::AX.at[p][a];
+                            if c != 0.0 {
+                                for bb in 0..AW {
+                                    tmp[p][bb] += c * mt[a][bb];
+                                }
+                            }
+                        }
+                    }
+                    let (oy0, ox0) = (ty * MH, tx * MW);
+                    let obase = (b * cout + co) * ho * wo;
+                    for (p, tp) in tmp.iter().enumerate() {
+                        let oy = oy0 + p;
+                        if oy >= ho {
+                            break;
+                        }
+                        for q in 0..MW {
+                            let ox = ox0 + q;
+                            if ox >= wo {
+                                break;
+                            }
+                            let mut s = bias;
+                            for bb in 0..AW {
+                                let c = W::AX.at[q][bb];
+                                if c != 0.0 {
+                                    s += c * tp[bb];
+                                }
+                            }
+                            let o = obase + oy * wo + ox;
+                            if let Some(r) = epi.res {
+                                s += r[o];
+                            }
+                            // SAFETY: o < n * cout * ho * wo (asserted above); tiles are
+                            // disjoint, so blocks write disjoint elements.
+                            unsafe { *yp.0.add(o) = epi.act.apply(s) };
+                        }
+                    }
+                }
+            }
+        },
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The 1-D transforms compute the correlation exactly in f64 terms: checked on random
+    /// values with a bound far below f32 rounding of the result.
+    fn check_axis<const A: usize, const M: usize>(ax: &Axis<A, M>) {
+        let mut rng = crate::ops::Rng::new(11);
+        let r = ax.r;
+        let d: Vec<f64> = (0..A).map(|_| rng.sym(1.0) as f64).collect();
+        let k: Vec<f64> = (0..r).map(|_| rng.sym(1.0) as f64).collect();
+        let gk: Vec<f64> = (0..A)
+            .map(|j| (0..r).map(|l| ax.g[j][l] * k[l]).sum())
+            .collect();
+        let bd: Vec<f64> = (0..A)
+            .map(|j| (0..A).map(|i| ax.bt[j][i] as f64 * d[i]).sum())
+            .collect();
+        for i in 0..M {
+            let got: f64 = (0..A).map(|j| ax.at[i][j] as f64 * gk[j] * bd[j]).sum();
+            let want: f64 = (0..r).map(|l| d[i + l] * k[l]).sum();
+            assert!(
+                (got - want).abs() < 1e-6,
+                "F({M},{r}) output {i}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn axis_transforms_compute_the_correlation() {
+        check_axis(&Id::AX);
+        check_axis(&F23::AX);
+        check_axis(&F43::AX);
+        check_axis(&F45::AX);
+        check_axis(&Axis::<6, 4>::new([0.0, 1.0, -1.0, 2.0, -2.0, 0.0]));
+        check_axis(&Axis::<6, 2>::new([0.0, 1.0, -1.0, 2.0, -2.0, 0.0]));
+    }
+
+    /// The F(2,3) matrices are the textbook ones up to the sign of each point's row.
+    #[test]
+    fn f23_is_the_textbook_transform() {
+        let bt = F23::AX.bt;
+        let want = [
+            [1.0, 0.0, -1.0, 0.0],
+            [0.0, 1.0, 1.0, 0.0],
+            [0.0, -1.0, 1.0, 0.0],
+            [0.0, 1.0, 0.0, -1.0],
+        ];
+        for j in 0..4 {
+            let s = if bt[j] == want[j] { 1.0 } else { -1.0 };
+            assert_eq!(bt[j].map(|v| v * s), want[j], "row {j}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod drift {
+    use super::*;
+    use crate::Tensor;
+
+    /// `act(conv(x, w) + bias + res)` in f64 (the activation on the f64 sum).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn naive(
+        x: &Tensor,
+        w: &Tensor,
+        p: (usize, usize),
+        bias: Option<&[f32]>,
+        res: Option<&[f32]>,
+        act: Act,
+    ) -> Vec<f64> {
+        let (n, cin, h, wd) = (x.shape[0], x.shape[1], x.shape[2], x.shape[3]);
+        let (cout, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
+        let (ho, wo) = (h + 2 * p.0 - kh + 1, wd + 2 * p.1 - kw + 1);
+        let mut y = vec![0f64; n * cout * ho * wo];
+        for b in 0..n {
+            for o in 0..cout {
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let mut acc = bias.map_or(0.0, |b| b[o] as f64);
+                        for c in 0..cin {
+                            for u in 0..kh {
+                                for v in 0..kw {
+                                    let iy = (oy + u) as isize - p.0 as isize;
+                                    let ix = (ox + v) as isize - p.1 as isize;
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < wd
+                                    {
+                                        acc += x.data
+                                            [((b * cin + c) * h + iy as usize) * wd + ix as usize]
+                                            as f64
+                                            * w.data[((o * cin + c) * kh + u) * kw + v] as f64;
+                                    }
+                                }
+                            }
+                        }
+                        let i = ((b * cout + o) * ho + oy) * wo + ox;
+                        if let Some(r) = res {
+                            acc += r[i] as f64;
+                        }
+                        y[i] = match act {
+                            Act::None => acc,
+                            Act::Relu => acc.max(0.0),
+                            Act::LeakyRelu(a) => {
+                                if acc >= 0.0 {
+                                    acc
+                                } else {
+                                    acc * a as f64
+                                }
+                            }
+                            Act::Tanh => acc.tanh(),
+                            Act::Sigmoid => 1.0 / (1.0 + (-acc).exp()),
+                            Act::Mish => acc * (1.0 + acc.exp()).ln().tanh(),
+                        };
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// max |got - want| / max(1, max |want|).
+    pub(super) fn err(got: &[f32], want: &[f64]) -> f64 {
+        let m = want.iter().fold(1f64, |m, v| m.max(v.abs()));
+        got.iter()
+            .zip(want)
+            .fold(0f64, |e, (g, w)| e.max((*g as f64 - w).abs()))
+            / m
+    }
+
+    /// Print the f32 error of the direct path and of every transform against f64 at a few
+    /// sizes (`cargo test --release --lib winograd::drift -- --ignored --nocapture`): where
+    /// the bounds of the tests come from.
+    #[test]
+    #[ignore = "measurement: prints the drift table"]
+    fn print_drift() {
+        use crate::ops::harness::run_cpu;
+        let mut rng = crate::ops::Rng::new(5);
+        for &(cin, cout, h, w) in &[(5, 3, 7, 13), (32, 32, 31, 45), (128, 128, 24, 40)] {
+            for kind in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H] {
+                let (kh, kw) = kind.kernel();
+                let p = (kh / 2, kw / 2);
+                let x = rng.tensor(&[2, cin, h, w], 1.0);
+                let sc = 1.0 / ((cin * kh * kw) as f32).sqrt();
+                let wt = rng.tensor(&[cout, cin, kh, kw], sc);
+                let op = crate::ops::Conv2d::new(1, 0).pad2(p.0, p.1);
+                let direct = run_cpu(&op, &[&x, &wt]);
+                let want = naive(&x, &wt, p, None, None, Act::None);
+                let g =
+                    super::super::conv_geo(&x.shape, &wt.shape, 4, [1; 3], [0, p.0, p.1]).unwrap();
+                let ww = transform_weights(kind, &wt.data, cout, cin);
+                let mut y = vec![0f32; want.len()];
+                let e = Epi {
+                    bias: None,
+                    res: None,
+                    act: Act::None,
+                };
+                conv(&g, &x.data, &ww, e, &mut y);
+                println!(
+                    "{kind:?} cin {cin} cout {cout} {h}x{w}: direct {:.2e} winograd {:.2e}",
+                    err(&direct.data, &want),
+                    err(&y, &want)
+                );
+            }
+        }
+        // F(4,3) point sets
+        for pts in [
+            [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+            [0.0, 1.0, -1.0, 0.5, -2.0, 0.0],
+            [0.0, 1.0, -1.0, 0.5, -0.5, 0.0],
+            [0.0, 1.0, -1.0, 2.0, -0.5, 0.0],
+            [0.0, -1.0, 1.0, 0.5, 2.0, 0.0],
+        ] {
+            let ax = Axis::<6, 4>::new(pts);
+            let (cin, cout, h, w) = (128usize, 64usize, 24usize, 40usize);
+            let x = rng.tensor(&[1, cin, h, w], 1.0);
+            let wt = rng.tensor(&[cout, cin, 3, 3], 1.0 / ((cin * 9) as f32).sqrt());
+            let want = naive(&x, &wt, (1, 1), None, None, Act::None);
+            // the transform along both axes in f32 like `run`, but with runtime matrices
+            let mut worst = 0f64;
+            let m = want.iter().fold(1f64, |m, v| m.max(v.abs()));
+            for co in 0..cout {
+                for ty in 0..h / 4 {
+                    for tx in 0..w / 4 {
+                        let mut acc = [[0f32; 4]; 4];
+                        let mut mm = [[0f32; 6]; 6];
+                        for ci in 0..cin {
+                            let mut d = [[0f32; 6]; 6];
+                            for i in 0..6 {
+                                for j in 0..6 {
+                                    let (iy, ix) =
+                                        ((ty * 4 + i) as isize - 1, (tx * 4 + j) as isize - 1);
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w
+                                    {
+                                        d[i][j] = x.data[(ci * h + iy as usize) * w + ix as usize];
+                                    }
+                                }
+                            }
+                            let k = &wt.data[(co * cin + ci) * 9..][..9];
+                            for a in 0..6 {
+                                for b in 0..6 {
+                                    let mut v = 0f32;
+                                    let mut u = 0f64;
+                                    for i in 0..6 {
+                                        for j in 0..6 {
+                                            v += ax.bt[a][i] * d[i][j] * ax.bt[b][j];
+                                        }
+                                    }
+                                    for i in 0..3 {
+                                        for j in 0..3 {
+                                            u += ax.g[a][i] * k[i * 3 + j] as f64 * ax.g[b][j];
+                                        }
+                                    }
+                                    mm[a][b] += v * u as f32;
+                                }
+                            }
+                        }
+                        for p in 0..4 {
+                            for q in 0..4 {
+                                for a in 0..6 {
+                                    for b in 0..6 {
+                                        acc[p][q] += ax.at[p][a] * mm[a][b] * ax.at[q][b];
+                                    }
+                                }
+                                let o = (co * h + ty * 4 + p) * w + tx * 4 + q;
+                                worst = worst.max((acc[p][q] as f64 - want[o]).abs() / m);
+                            }
+                        }
+                    }
+                }
+            }
+            println!("F(4,3) points {:?}: {worst:.2e}", &pts[..5]);
+        }
+    }
+}
