@@ -29,14 +29,10 @@ pub fn run_case(
     case: Case,
     warmup: usize,
     reps: usize,
-    policy: crate::gpu::KernelPolicy,
+    opts: CompileOptions,
 ) -> Result<BenchResult> {
     let (name, flops, bytes) = (case.label(), case.flops(), case.bytes());
     let built = case.build(1)?;
-    let opts = CompileOptions {
-        kernels: policy,
-        ..Default::default()
-    };
     let mut prog = built.program(backend, opts)?;
     let mut times = Vec::new();
     let timer;
@@ -156,21 +152,19 @@ pub fn run_model(
     h: usize,
     w: usize,
     reps: usize,
-    policy: crate::gpu::KernelPolicy,
+    opts: CompileOptions,
     profile_nodes: Option<&std::path::Path>,
 ) -> Result<ModelBench> {
     use crate::model::{Inputs, Model, ModelOptions, Runner};
     let family = match backend {
-        Backend::Gpu(g) => g.kernels(&policy)?.family().name(),
-        Backend::Cpu => "cpu",
+        Backend::Gpu(g) => g.kernels(&opts.kernels)?.family().name(),
+        Backend::Cpu if opts.cpu_prepare => "cpu",
+        Backend::Cpu => "cpu (direct)",
     };
     let t = Instant::now();
     let model = Model::build(weights, h, w, &ModelOptions::default())?;
     let gmac = model.graph.macs() as f64 / 1e9;
-    let opts = CompileOptions {
-        kernels: policy,
-        ..Default::default()
-    };
+    let policy = opts.kernels;
     let mut runner = Runner::with_options(backend, model, opts)?;
     let compile_s = t.elapsed().as_secs_f64();
     let mut rng = Rng::new(3);

@@ -97,6 +97,11 @@ struct BenchArgs {
     /// guard words; the error and its bound are printed, out-of-bound cases fail).
     #[arg(long)]
     check: bool,
+    /// The cpu backend's convolutions: winograd (the default policy, see
+    /// `src/ops/conv/winograd.rs`), direct (every op's reference path), or both (`ops`: each
+    /// case both ways, one after the other; `model`: a direct run, then a Winograd one).
+    #[arg(long, default_value = "winograd", value_parser = ["winograd", "direct", "both"])]
+    cpu_conv: String,
 }
 
 fn info() -> bicmp::Result<()> {
@@ -166,6 +171,26 @@ fn write_json(j: &std::path::Path, mut runs: Vec<serde_json::Value>) -> bicmp::R
 
 fn bench(a: BenchArgs) -> bicmp::Result<()> {
     let policy = bicmp::cli::parse_policy(&a.kernels, &a.precision)?;
+    // The compile options of each run on backend `b` (`--cpu-conv both`: direct, then
+    // Winograd, on the cpu backend).
+    let compile_options = |b: &Backend| -> Vec<bicmp::graph::CompileOptions> {
+        let base = bicmp::graph::CompileOptions {
+            kernels: policy,
+            ..Default::default()
+        };
+        let prepare: &[bool] = match (b.is_gpu(), a.cpu_conv.as_str()) {
+            (true, _) | (false, "winograd") => &[true],
+            (false, "direct") => &[false],
+            _ => &[false, true],
+        };
+        prepare
+            .iter()
+            .map(|&cpu_prepare| bicmp::graph::CompileOptions {
+                cpu_prepare,
+                ..base.clone()
+            })
+            .collect()
+    };
     let mut backends = Vec::new();
     if a.backend == "auto" {
         let (b, why) = bicmp::cli::choose_backend("auto")?;
@@ -199,17 +224,19 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
                 bicmp::bench::plan_model(b, &w, a.height, a.width, 4, policy)?;
             } else {
                 let nodes = std::env::var_os("BICMP_PROFILE_NODES").map(std::path::PathBuf::from);
-                let r = bicmp::bench::run_model(
-                    b,
-                    &w,
-                    a.height,
-                    a.width,
-                    a.reps,
-                    policy,
-                    nodes.as_deref(),
-                )?;
-                r.print();
-                runs.push(r.to_json());
+                for opts in compile_options(b) {
+                    let r = bicmp::bench::run_model(
+                        b,
+                        &w,
+                        a.height,
+                        a.width,
+                        a.reps,
+                        opts,
+                        nodes.as_deref(),
+                    )?;
+                    r.print();
+                    runs.push(r.to_json());
+                }
             }
         }
         if let (Some(j), false) = (&a.json, runs.is_empty()) {
@@ -250,9 +277,23 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
     for b in &backends {
         println!("backend: {}", b.describe());
         bicmp::bench::print_header();
-        for c in selected()? {
-            let r = bicmp::bench::run_case(b, c, 1, a.reps.max(1), policy)?;
-            bicmp::bench::print_row(&r);
+        // One case list per compile option, run case by case (both ways in turn).
+        let opts = compile_options(b);
+        let mut lists = Vec::new();
+        for _ in &opts {
+            lists.push(selected()?.into_iter());
+        }
+        'cases: loop {
+            for (o, list) in opts.iter().zip(&mut lists) {
+                let Some(c) = list.next() else {
+                    break 'cases;
+                };
+                let mut r = bicmp::bench::run_case(b, c, 1, a.reps.max(1), o.clone())?;
+                if opts.len() > 1 && !o.cpu_prepare {
+                    r.name = format!("{} (direct)", r.name);
+                }
+                bicmp::bench::print_row(&r);
+            }
         }
         if a.what == "ops" && !b.is_gpu() && a.filter.is_none() {
             bicmp::bench::print_row(&bicmp::bench::gemm_reference(

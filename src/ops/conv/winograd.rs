@@ -273,7 +273,11 @@ unsafe impl Sync for SendPtr {}
 /// weights `ww` (`ww.kind.fits(g)`, its channels those of `g`).
 pub(crate) fn conv(g: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
     let (ah, aw) = ww.kind.alpha();
-    let block = (BLOCK_VALUES / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
+    let bv = std::env::var("WB")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(BLOCK_VALUES); // XXX
+    let block = (bv / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
     conv_blocked(g, x, ww, epi, y, block)
 }
 
@@ -309,78 +313,79 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
     let (n, cin, cout) = (g.n, g.cin, g.cout);
     let [_, h, w] = g.i;
     let [_, ho, wo] = g.o;
-    let (ph, pw) = (g.p[1] as isize, g.p[2] as isize);
+    let (ph, pw) = (g.p[1] as isize, g.p[2]);
     let a2 = AH * AW;
     let (th, tw) = (ho.div_ceil(MH), wo.div_ceil(MW));
-    let per_img = th * tw;
-    let total = n * per_img;
-    if total == 0 || cout == 0 {
+    // Padded input row: input columns -pw .. tw * MW + AW - MW - pw.
+    let wp = tw * MW + AW - MW;
+    let rows = n * th;
+    if rows == 0 || cout == 0 {
         return;
     }
     assert!(x.len() >= n * cin * h * w && y.len() >= n * cout * ho * wo);
     assert!(u.len() >= a2 * cout * cin);
     assert!(epi.bias.is_none_or(|b| b.len() >= cout));
     assert!(epi.res.is_none_or(|r| r.len() >= n * cout * ho * wo));
-    let block = block.clamp(1, total);
+    // Blocks of whole tile rows.
+    let brows = block.div_ceil(tw).clamp(1, rows);
     let yp = SendPtr(y.as_mut_ptr());
-    (0..total.div_ceil(block)).into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(v, m): &mut (Vec<f32>, Vec<f32>), bi| {
-            let (t0, t1) = (bi * block, ((bi + 1) * block).min(total));
-            let nt = t1 - t0;
+    (0..rows.div_ceil(brows)).into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new(), Vec::new()),
+        |(v, m, s): &mut (Vec<f32>, Vec<f32>, Vec<f32>), bi| {
+            let (r0, r1) = (bi * brows, ((bi + 1) * brows).min(rows));
+            let nt = (r1 - r0) * tw;
             v.resize(a2 * cin * nt, 0.0);
             m.resize(a2 * cout * nt, 0.0);
-            // 1. input transform: V[xi, ci, t]
+            s.resize((2 * AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
+            // 1. input transform: V[xi, ci, t], one (channel, tile row) at a time
             for ci in 0..cin {
-                for (tl, t) in (t0..t1).enumerate() {
-                    let (b, r) = (t / per_img, t % per_img);
-                    let (ty, tx) = (r / tw, r % tw);
+                for (rl, r) in (r0..r1).enumerate() {
+                    let (b, ty) = (r / th, r % th);
                     let plane = &x[(b * cin + ci) * h * w..][..h * w];
-                    let iy0 = (ty * MH) as isize - ph;
-                    let ix0 = (tx * MW) as isize - pw;
-                    let mut d = [[0f32; AW]; AH];
-                    if iy0 >= 0 && ix0 >= 0 && iy0 as usize + AH <= h && ix0 as usize + AW <= w {
-                        let (iy0, ix0) = (iy0 as usize, ix0 as usize);
-                        for (i, di) in d.iter_mut().enumerate() {
-                            di.copy_from_slice(&plane[(iy0 + i) * w + ix0..][..AW]);
+                    let (din, rt) = s.split_at_mut(AH * wp);
+                    // the AH padded input rows of this tile row
+                    for i in 0..AH {
+                        let row = &mut din[i * wp..(i + 1) * wp];
+                        let iy = (ty * MH) as isize - ph + i as isize;
+                        if iy < 0 || iy >= h as isize {
+                            row.fill(0.0);
+                            continue;
                         }
-                    } else {
-                        for (i, di) in d.iter_mut().enumerate() {
-                            let iy = iy0 + i as isize;
-                            if iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            let row = &plane[iy as usize * w..][..w];
-                            for (j, dv) in di.iter_mut().enumerate() {
-                                let ix = ix0 + j as isize;
-                                if ix >= 0 && ix < w as isize {
-                                    *dv = row[ix as usize];
-                                }
-                            }
+                        let src = &plane[iy as usize * w..][..w];
+                        let hi = (pw + w).min(wp);
+                        row[..pw.min(wp)].fill(0.0);
+                        if hi > pw {
+                            row[pw..hi].copy_from_slice(&src[..hi - pw]);
                         }
+                        row[hi.max(pw)..].fill(0.0);
                     }
-                    // tmp = BTh d, then V = tmp BTw^T
-                    let mut tmp = [[0f32; AW]; AH];
+                    // vertical: rt[a] = sum_i BTh[a][i] din[i]
+                    let rt = &mut rt[..AH * wp];
                     for a in 0..AH {
+                        let out = &mut rt[a * wp..(a + 1) * wp];
+                        out.fill(0.0);
                         for i in 0..AH {
                             let c = H::AX.bt[a][i];
                             if c != 0.0 {
-                                for j in 0..AW {
-                                    tmp[a][j] += c * d[i][j];
+                                let src = &din[i * wp..(i + 1) * wp];
+                                for (o, d) in out.iter_mut().zip(src) {
+                                    *o += c * d;
                                 }
                             }
                         }
                     }
+                    // horizontal: V[a, b][tx] = sum_j BTw[b][j] rt[a][tx * MW + j]
                     for a in 0..AH {
-                        for bb in 0..AW {
-                            let mut s = 0f32;
-                            for j in 0..AW {
-                                let c = W::AX.bt[bb][j];
-                                if c != 0.0 {
-                                    s += c * tmp[a][j];
-                                }
-                            }
-                            v[((a * AW + bb) * cin + ci) * nt + tl] = s;
+                        let ra = &rt[a * wp..(a + 1) * wp];
+                        let base = (a * AW * cin + ci) * nt + rl * tw;
+                        let mut tx = 0;
+                        while tx + LANES <= tw {
+                            in_h::<AW, MW, LANES, W>(ra, tx, v, base, cin * nt);
+                            tx += LANES;
+                        }
+                        while tx < tw {
+                            in_h::<AW, MW, 1, W>(ra, tx, v, base, cin * nt);
+                            tx += 1;
                         }
                     }
                 }
@@ -403,63 +408,131 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
                     )
                 };
             }
-            // 3. inverse transform + epilogue, straight into y
+            // 3. inverse transform + epilogue, one (channel, tile row) at a time, straight
+            // into y
             let yp = yp;
             for co in 0..cout {
                 let bias = epi.bias.map_or(0.0, |b| b[co]);
-                for (tl, t) in (t0..t1).enumerate() {
-                    let (b, r) = (t / per_img, t % per_img);
-                    let (ty, tx) = (r / tw, r % tw);
-                    let mut mt = [[0f32; AW]; AH];
-                    for (a, ma) in mt.iter_mut().enumerate() {
-                        for (bb, mv) in ma.iter_mut().enumerate() {
-                            *mv = m[((a * AW + bb) * cout + co) * nt + tl];
-                        }
-                    }
-                    // tmp = ATh mt [MH, AW], out = tmp ATw^T [MH, MW]
-                    let mut tmp = [[0f32; AW]; MH];
+                for (rl, r) in (r0..r1).enumerate() {
+                    let (b, ty) = (r / th, r % th);
+                    let (t, orow) = s.split_at_mut(MH * AW * tw);
+                    // vertical: t[p, bb][tx] = sum_a ATh[p][a] M[a, bb][tx]
                     for p in 0..MH {
-                        for a in 0..AH {
-                            let c = H::AX.at[p][a];
-                            if c != 0.0 {
-                                for bb in 0..AW {
-                                    tmp[p][bb] += c * mt[a][bb];
+                        for bb in 0..AW {
+                            let out = &mut t[(p * AW + bb) * tw..][..tw];
+                            out.fill(0.0);
+                            for a in 0..AH {
+                                let c = H::AX.at[p][a];
+                                if c != 0.0 {
+                                    let src =
+                                        &m[((a * AW + bb) * cout + co) * nt + rl * tw..][..tw];
+                                    for (o, d) in out.iter_mut().zip(src) {
+                                        *o += c * d;
+                                    }
                                 }
                             }
                         }
                     }
-                    let (oy0, ox0) = (ty * MH, tx * MW);
-                    let obase = (b * cout + co) * ho * wo;
-                    for (p, tp) in tmp.iter().enumerate() {
-                        let oy = oy0 + p;
+                    // horizontal: orow[p][tx * MW + q] = bias + sum_bb ATw[q][bb] t[p, bb][tx]
+                    let orow = &mut orow[..MH * tw * MW];
+                    for p in 0..MH {
+                        let tp = &t[p * AW * tw..(p + 1) * AW * tw];
+                        let op = &mut orow[p * tw * MW..(p + 1) * tw * MW];
+                        let mut tx = 0;
+                        while tx + LANES <= tw {
+                            out_h::<AW, MW, LANES, W>(tp, tw, tx, bias, op);
+                            tx += LANES;
+                        }
+                        while tx < tw {
+                            out_h::<AW, MW, 1, W>(tp, tw, tx, bias, op);
+                            tx += 1;
+                        }
+                    }
+                    // epilogue into the output rows
+                    for p in 0..MH {
+                        let oy = ty * MH + p;
                         if oy >= ho {
                             break;
                         }
-                        for q in 0..MW {
-                            let ox = ox0 + q;
-                            if ox >= wo {
-                                break;
+                        let o = ((b * cout + co) * ho + oy) * wo;
+                        let vals = &mut orow[p * tw * MW..][..wo];
+                        if let Some(res) = epi.res {
+                            for (v, r) in vals.iter_mut().zip(&res[o..o + wo]) {
+                                *v += r;
                             }
-                            let mut s = bias;
-                            for bb in 0..AW {
-                                let c = W::AX.at[q][bb];
-                                if c != 0.0 {
-                                    s += c * tp[bb];
-                                }
-                            }
-                            let o = obase + oy * wo + ox;
-                            if let Some(r) = epi.res {
-                                s += r[o];
-                            }
-                            // SAFETY: o < n * cout * ho * wo (asserted above); tiles are
-                            // disjoint, so blocks write disjoint elements.
-                            unsafe { *yp.0.add(o) = epi.act.apply(s) };
                         }
+                        epi.act.apply_slice(vals);
+                        // SAFETY: o + wo <= n * cout * ho * wo (asserted above); tile rows
+                        // are disjoint, so blocks write disjoint output rows.
+                        unsafe { std::ptr::copy_nonoverlapping(vals.as_ptr(), yp.0.add(o), wo) };
                     }
                 }
             }
         },
     );
+}
+
+/// Tiles whose horizontal transforms run side by side (SIMD lanes).
+const LANES: usize = 8;
+
+/// The horizontal input transform of the `L` tiles from `tx` of one transformed row `ra`:
+/// `v[base + bb * stride + tx + l] = sum_j BTw[bb][j] ra[(tx + l) * MW + j]`.
+#[inline(always)]
+fn in_h<const AW: usize, const MW: usize, const L: usize, W: AxisT<AW, MW>>(
+    ra: &[f32],
+    tx: usize,
+    v: &mut [f32],
+    base: usize,
+    stride: usize,
+) {
+    let mut d = [[0f32; L]; AW];
+    for (j, dj) in d.iter_mut().enumerate() {
+        for (l, dv) in dj.iter_mut().enumerate() {
+            *dv = ra[(tx + l) * MW + j];
+        }
+    }
+    for bb in 0..AW {
+        let mut acc = [0f32; L];
+        for (j, dj) in d.iter().enumerate() {
+            let c = W::AX.bt[bb][j];
+            if c != 0.0 {
+                for l in 0..L {
+                    acc[l] += c * dj[l];
+                }
+            }
+        }
+        v[base + bb * stride + tx..][..L].copy_from_slice(&acc);
+    }
+}
+
+/// The horizontal output transform of the `L` tiles from `tx`: `op[(tx + l) * MW + q] = bias +
+/// sum_bb ATw[q][bb] tp[bb * tw + tx + l]`.
+#[inline(always)]
+fn out_h<const AW: usize, const MW: usize, const L: usize, W: AxisT<AW, MW>>(
+    tp: &[f32],
+    tw: usize,
+    tx: usize,
+    bias: f32,
+    op: &mut [f32],
+) {
+    let mut d = [[0f32; L]; AW];
+    for (bb, db) in d.iter_mut().enumerate() {
+        db.copy_from_slice(&tp[bb * tw + tx..][..L]);
+    }
+    for q in 0..MW {
+        let mut acc = [bias; L];
+        for (bb, db) in d.iter().enumerate() {
+            let c = W::AX.at[q][bb];
+            if c != 0.0 {
+                for l in 0..L {
+                    acc[l] += c * db[l];
+                }
+            }
+        }
+        for (l, a) in acc.iter().enumerate() {
+            op[(tx + l) * MW + q] = *a;
+        }
+    }
 }
 
 #[cfg(test)]
