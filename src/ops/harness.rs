@@ -306,7 +306,12 @@ pub fn check_case_with(
         policy.family.name()
     );
     let b = case.build(seed)?;
-    let mut cpu = b.program(&Backend::Cpu, CompileOptions::default())?;
+    // The oracle: every op's reference path (no Winograd convolutions).
+    let oracle = CompileOptions {
+        cpu_prepare: false,
+        ..Default::default()
+    };
+    let mut cpu = b.program(&Backend::Cpu, oracle)?;
     cpu.run()?;
     let opts = CompileOptions {
         reuse: false,

@@ -12,7 +12,8 @@
 //!   `M[xi] = U[xi] [Cout, Cin] x V[xi] [Cin, tiles]` (the `gemm` crate, single-threaded as in
 //!   [`super::band_gemm`]), then the inverse transform `Y = ATh M ATw^T` fused with the
 //!   epilogue (bias, residual, activation), written straight into the output. A block holds
-//!   about [`BLOCK_VALUES`] values of `V` and `M`, so they stay in the core's cache.
+//!   about [`BLOCK_VALUES`] values of `V` and `M`, so that one position's slices of them stay
+//!   in the core's cache while its GEMM runs.
 //!
 //! Transforms ([`Kind`]): `F(2x2,3x3)` (alpha 4, points 0, 1, -1, inf), `F(4x4,3x3)` (alpha
 //! 6, points 0, 1, -1, 1/2, -2, inf: the set of the five measured in the tests that gave the
@@ -26,14 +27,15 @@
 //! take `F(4x4,3x3)` when `Cin` and `Cout` are at least [`MIN_CHANNELS`] (narrower layers are
 //! bound by the transforms, not the multiplies), 1x5 / 5x1 layers take the 1-D `F(4,5)`;
 //! everything else (strided, 7x7, 1x1, 3-D) keeps the direct path. `CompileOptions::
-//! cpu_prepare = false` (`bicmp --cpu-direct`) turns the whole thing off.
+//! cpu_prepare = false` (`bicmp bench --cpu-conv direct`) turns the whole thing off.
 
 use super::Geo;
 use crate::ops::Act;
 use rayon::prelude::*;
 
-/// Target f32 values of one block's transformed input and products (1 MiB).
-pub(crate) const BLOCK_VALUES: usize = 1 << 18;
+/// Target f32 values of one block's transformed input and products (4 MiB; 1 MiB measured
+/// 10-40 % slower at the network's shapes: the GEMMs want an N of 100+ tiles).
+pub(crate) const BLOCK_VALUES: usize = 1 << 20;
 /// Fewest tiles per block (the GEMMs' N).
 const MIN_TILES: usize = 32;
 /// Layers narrower than this (in Cin or Cout) keep the direct path.
@@ -273,11 +275,7 @@ unsafe impl Sync for SendPtr {}
 /// weights `ww` (`ww.kind.fits(g)`, its channels those of `g`).
 pub(crate) fn conv(g: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
     let (ah, aw) = ww.kind.alpha();
-    let bv = std::env::var("WB")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(BLOCK_VALUES); // XXX
-    let block = (bv / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
+    let block = (BLOCK_VALUES / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
     conv_blocked(g, x, ww, epi, y, block)
 }
 
@@ -336,42 +334,46 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
             let nt = (r1 - r0) * tw;
             v.resize(a2 * cin * nt, 0.0);
             m.resize(a2 * cout * nt, 0.0);
-            s.resize((2 * AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
+            s.resize((AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
             // 1. input transform: V[xi, ci, t], one (channel, tile row) at a time
             for ci in 0..cin {
                 for (rl, r) in (r0..r1).enumerate() {
                     let (b, ty) = (r / th, r % th);
                     let plane = &x[(b * cin + ci) * h * w..][..h * w];
-                    let (din, rt) = s.split_at_mut(AH * wp);
-                    // the AH padded input rows of this tile row
-                    for i in 0..AH {
-                        let row = &mut din[i * wp..(i + 1) * wp];
-                        let iy = (ty * MH) as isize - ph + i as isize;
-                        if iy < 0 || iy >= h as isize {
-                            row.fill(0.0);
-                            continue;
-                        }
-                        let src = &plane[iy as usize * w..][..w];
-                        let hi = (pw + w).min(wp);
-                        row[..pw.min(wp)].fill(0.0);
-                        if hi > pw {
-                            row[pw..hi].copy_from_slice(&src[..hi - pw]);
-                        }
-                        row[hi.max(pw)..].fill(0.0);
-                    }
-                    // vertical: rt[a] = sum_i BTh[a][i] din[i]
-                    let rt = &mut rt[..AH * wp];
+                    // vertical, straight from the input rows: rt[a][pw + x] = sum_i BTh[a][i]
+                    // x[iy0 + i][x], zero outside the input
+                    let rt = &mut s[..AH * wp];
+                    let iy0 = (ty * MH) as isize - ph;
+                    let hi = (pw + w).min(wp);
                     for a in 0..AH {
                         let out = &mut rt[a * wp..(a + 1) * wp];
-                        out.fill(0.0);
+                        out[..pw.min(wp)].fill(0.0);
+                        out[hi.max(pw)..].fill(0.0);
+                        if hi <= pw {
+                            continue;
+                        }
+                        let out = &mut out[pw..hi];
+                        let mut first = true;
                         for i in 0..AH {
                             let c = H::AX.bt[a][i];
-                            if c != 0.0 {
-                                let src = &din[i * wp..(i + 1) * wp];
+                            let iy = iy0 + i as isize;
+                            if c == 0.0 || iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            let src = &plane[iy as usize * w..][..hi - pw];
+                            if first {
+                                for (o, d) in out.iter_mut().zip(src) {
+                                    *o = c * d;
+                                }
+                                first = false;
+                            } else {
                                 for (o, d) in out.iter_mut().zip(src) {
                                     *o += c * d;
                                 }
                             }
+                        }
+                        if first {
+                            out.fill(0.0);
                         }
                     }
                     // horizontal: V[a, b][tx] = sum_j BTw[b][j] rt[a][tx * MW + j]
@@ -764,6 +766,178 @@ mod drift {
                 }
             }
             println!("F(4,3) points {:?}: {worst:.2e}", &pts[..5]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod exact {
+    use super::drift::{err, naive};
+    use super::*;
+    use crate::graph::{CompileOptions, Op};
+    use crate::ops::harness::{run_cpu, Case};
+    use crate::ops::Conv2d;
+    use crate::Tensor;
+
+    /// Bound on max|winograd - f64| / max(1, max|f64|). The direct path's f32 error at these
+    /// sizes measured <= 2.5e-7 (`drift::print_drift`, cin 5: 1.2e-7 .. 2.4e-7); F(2x2,3x3)
+    /// measured no worse than direct (1.7e-7), bound 4x direct; the alpha 6 and 8 transforms
+    /// amplify rounding (F(4x4,3x3) 1.1e-6, F(4,5) 5.8e-7 at cin 5; 3.2e-6 / 2.1e-6 at
+    /// cin 128), bound 16x direct.
+    fn tol(kind: Kind) -> f64 {
+        let direct = 2.5e-7;
+        match kind {
+            Kind::F2x2 => 4.0 * direct,
+            _ => 16.0 * direct,
+        }
+    }
+
+    /// Every transform against the f64 convolution at odd sizes (H 7, W 13, two images, 5 -> 3
+    /// channels), padding 0 and "same", with bias, residual and an activation, in one block
+    /// and in blocks of one tile row (blocks across the image boundary).
+    #[test]
+    fn transforms_match_naive_f64_at_odd_sizes() {
+        let mut rng = crate::ops::Rng::new(21);
+        let (n, cin, cout, h, w) = (2, 5, 3, 7, 13);
+        for kind in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H] {
+            let (kh, kw) = kind.kernel();
+            for p in [(0, 0), (kh / 2, kw / 2)] {
+                for (act, epi_on) in [
+                    (Act::None, false),
+                    (Act::Mish, true),
+                    (Act::LeakyRelu(0.1), true),
+                ] {
+                    let (ho, wo) = (h + 2 * p.0 - kh + 1, w + 2 * p.1 - kw + 1);
+                    let x = rng.tensor(&[n, cin, h, w], 1.0);
+                    let wt = rng.tensor(&[cout, cin, kh, kw], 0.5);
+                    let bias = rng.tensor(&[cout], 0.5);
+                    let res = rng.tensor(&[n, cout, ho, wo], 1.0);
+                    let (b, r) = if epi_on {
+                        (Some(bias.data.as_slice()), Some(res.data.as_slice()))
+                    } else {
+                        (None, None)
+                    };
+                    let want = naive(&x, &wt, p, b, r, act);
+                    let g = super::super::conv_geo(&x.shape, &wt.shape, 4, [1; 3], [0, p.0, p.1])
+                        .unwrap();
+                    let ww = transform_weights(kind, &wt.data, cout, cin);
+                    for block in [1, 1000] {
+                        let mut y = vec![f32::NAN; want.len()];
+                        let e = Epi {
+                            bias: b,
+                            res: r,
+                            act,
+                        };
+                        conv_blocked(&g, &x.data, &ww, e, &mut y, block);
+                        let e = err(&y, &want);
+                        assert!(
+                            e <= tol(kind),
+                            "{kind:?} pad {p:?} {act:?} block {block}: error {e:.2e} > {:.2e}",
+                            tol(kind)
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    /// The policy: stride-1 3x3 / 1x5 / 5x1 layers of 16+ channels; strided, 7x7, 1x1 and
+    /// narrow layers keep the direct path (no prepared data).
+    #[test]
+    fn policy_takes_only_what_it_fits() {
+        let prep = |op: &Conv2d, x: &[usize], w: &[usize]| {
+            let wt = Tensor::zeros(w);
+            op.cpu_prepare(&[None, Some(&wt)], &[x, w])
+                .and_then(|p| p.downcast_ref::<WinoWeights>().map(|ww| ww.kind))
+        };
+        let x = [1, 16, 9, 11];
+        assert_eq!(
+            prep(&Conv2d::new(1, 1), &x, &[16, 16, 3, 3]),
+            Some(Kind::F4x4)
+        );
+        assert_eq!(
+            prep(&Conv2d::new(1, 0), &x, &[16, 16, 3, 3]),
+            Some(Kind::F4x4)
+        );
+        assert_eq!(
+            prep(&Conv2d::new(1, 0).pad2(0, 2), &x, &[16, 16, 1, 5]),
+            Some(Kind::F4W)
+        );
+        assert_eq!(
+            prep(&Conv2d::new(1, 0).pad2(2, 0), &x, &[16, 16, 5, 1]),
+            Some(Kind::F4H)
+        );
+        assert_eq!(prep(&Conv2d::new(2, 1), &x, &[16, 16, 3, 3]), None);
+        assert_eq!(prep(&Conv2d::new(1, 3), &x, &[16, 16, 7, 7]), None);
+        assert_eq!(prep(&Conv2d::new(1, 0), &x, &[16, 16, 1, 1]), None);
+        assert_eq!(
+            prep(&Conv2d::new(1, 1), &[1, 8, 9, 11], &[16, 8, 3, 3]),
+            None
+        );
+        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[8, 16, 3, 3]), None);
+        // weights that are not a graph constant: nothing to prepare
+        let w = [16, 16, 3, 3];
+        assert!(Conv2d::new(1, 1)
+            .cpu_prepare(&[None, None], &[&x, &w])
+            .is_none());
+    }
+
+    /// A compiled CPU program runs the prepared (transformed) weights: bit for bit the op's
+    /// own prepare + prepared run, and not the direct path's bits; with `cpu_prepare: false`
+    /// (and for a strided layer either way) bit for bit the direct path.
+    #[test]
+    fn compiled_program_runs_the_prepared_weights() {
+        let run = |op: Conv2d, w: &[usize], prepare: bool| {
+            let case = Case::new(op.clone())
+                .input(&[2, 16, 11, 9], 1.0)
+                .constant(w, 0.3)
+                .constant(&[w[0]], 0.5);
+            let b = case.build(3).unwrap();
+            let opts = CompileOptions {
+                cpu_prepare: prepare,
+                ..Default::default()
+            };
+            let mut p = b.program(&crate::graph::Backend::Cpu, opts).unwrap();
+            p.run().unwrap();
+            let got = p.read(b.outputs[0]).unwrap();
+            // the same inputs by hand
+            let node = &b.graph.nodes[0];
+            let ins: Vec<Tensor> = node
+                .inputs
+                .iter()
+                .map(|&i| match &b.graph.tensors[i.idx()].kind {
+                    crate::graph::TensorKind::Constant(c) => (**c).clone(),
+                    _ => b.values.iter().find(|(id, _)| *id == i).unwrap().1.clone(),
+                })
+                .collect();
+            let refs: Vec<&Tensor> = ins.iter().collect();
+            let direct = run_cpu(&op, &refs);
+            let shapes: Vec<&[usize]> = ins.iter().map(|t| t.shape.as_slice()).collect();
+            let consts = [None, Some(&ins[1]), Some(&ins[2])];
+            let by_hand = op.cpu_prepare(&consts, &shapes).map(|pr| {
+                let mut out = vec![Tensor::zeros(&got.shape)];
+                op.cpu_prepared(&refs, &pr, &mut out);
+                out.remove(0)
+            });
+            (got, direct, by_hand)
+        };
+        let op = Conv2d::new(1, 1).with_bias().act(Act::Relu);
+        let (got, direct, by_hand) = run(op.clone(), &[17, 16, 3, 3], true);
+        assert_eq!(
+            got.data,
+            by_hand.expect("a 3x3 16->17 layer is prepared").data
+        );
+        assert_ne!(
+            got.data, direct.data,
+            "the Winograd path gave the direct path's bits"
+        );
+        let (got, direct, _) = run(op, &[17, 16, 3, 3], false);
+        assert_eq!(got.data, direct.data);
+        for prepare in [true, false] {
+            let (got, direct, by_hand) =
+                run(Conv2d::new(2, 1).with_bias(), &[17, 16, 3, 3], prepare);
+            assert!(by_hand.is_none());
+            assert_eq!(got.data, direct.data);
         }
     }
 }
