@@ -46,9 +46,24 @@ pub struct BackendArg {
     /// yet).
     #[arg(long, default_value = "f32", value_parser = ["f32", "f16"])]
     pub precision: String,
+    /// Convolutions of the cpu backend: winograd (stride-1 3x3, 1x5 and 5x1 layers through
+    /// Winograd transforms of weights transformed once at compile time) or direct (every op's
+    /// reference path: the outputs of earlier versions bit for bit). The gpu backend ignores
+    /// it.
+    #[arg(long, default_value = "winograd", value_parser = ["winograd", "direct"])]
+    pub cpu_conv: String,
 }
 
 impl BackendArg {
+    /// The compile options these flags ask for (`kernels`, `cpu_prepare`).
+    pub fn compile_options(&self) -> Result<crate::graph::CompileOptions> {
+        Ok(crate::graph::CompileOptions {
+            kernels: self.policy()?,
+            cpu_prepare: self.cpu_conv != "direct",
+            ..Default::default()
+        })
+    }
+
     /// The backend, checked against the kernel policy (see [`check_policy`]).
     pub fn get(&self) -> Result<Backend> {
         Ok(self.get_with_reason()?.0)
@@ -279,10 +294,7 @@ pub fn run_tensors(a: &RunTensorsArgs) -> Result<()> {
             predictions: true,
             dump: a.dump,
         },
-        crate::graph::CompileOptions {
-            kernels: a.backend.policy()?,
-            ..Default::default()
-        },
+        a.backend.compile_options()?,
     );
     let t = std::time::Instant::now();
     let (out, notice) = net.run_any_size(&inputs)?;
@@ -410,7 +422,7 @@ pub fn infer(a: &InferArgs) -> Result<()> {
         eprintln!("{n}");
     }
     let mut cfg = PipelineConfig::new(backend, Arc::new(weights));
-    cfg.compile.kernels = a.backend.policy()?;
+    cfg.compile = a.backend.compile_options()?;
     let mut pipe = Pipeline::new(cfg, source)?;
     if let Some(n) = pipe.region().padding_notice() {
         eprintln!("{n}");

@@ -569,7 +569,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 
     let mut cfg = PipelineConfig::new(backend.clone(), Arc::new(weights));
     cfg.size = size;
-    cfg.compile.kernels = policy;
+    cfg.compile = a.backend.compile_options()?;
     cfg.readback = Readback {
         warped_frame: true,
         inputs: true,

@@ -309,7 +309,7 @@ pub fn run(a: &SequenceArgs) -> Result<()> {
     let mut written: BTreeMap<String, usize> = BTreeMap::new();
     let mut config = PipelineConfig::new(backend, Arc::new(weights));
     config.size = size;
-    config.compile.kernels = a.backend.policy()?;
+    config.compile = a.backend.compile_options()?;
     let placement = Placement::Sensor { fill: 0.0 };
     let mut pipe: Option<Pipeline> = None;
     let t_run = Instant::now();

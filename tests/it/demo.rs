@@ -48,10 +48,24 @@ fn demo(tag: &str, extra: &[&str]) -> Run {
     }
 }
 
-/// The seeded-weights cpu run at the software size (shared by several tests).
+/// The seeded-weights cpu run at the software size (shared by several tests), on the
+/// reference path (`--cpu-conv direct`): its files are compared byte for byte with what
+/// bicmp wrote before the pipeline existed.
 fn cpu_run() -> &'static Run {
     static R: OnceLock<Run> = OnceLock::new();
-    R.get_or_init(|| demo("cpu", &["--backend", "cpu", "--size", "320x240"]))
+    R.get_or_init(|| {
+        demo(
+            "cpu",
+            &[
+                "--backend",
+                "cpu",
+                "--cpu-conv",
+                "direct",
+                "--size",
+                "320x240",
+            ],
+        )
+    })
 }
 
 fn rgb8(p: &Path) -> (u32, u32, Vec<u8>) {
@@ -312,7 +326,18 @@ fn cpu_demo_writes_every_file() {
 /// the outputs cropped back; the files bicmp wrote before the pipeline existed.
 #[test]
 fn cpu_demo_at_a_padded_size_writes_todays_files() {
-    let r = demo("padded", &["--backend", "cpu", "--size", "200x120"]);
+    // The reference path, whose files are recorded (see `cpu_run`).
+    let r = demo(
+        "padded",
+        &[
+            "--backend",
+            "cpu",
+            "--cpu-conv",
+            "direct",
+            "--size",
+            "200x120",
+        ],
+    );
     assert!(
         r.stdout.contains("network size: 200x120 at (220, 180)"),
         "{}",

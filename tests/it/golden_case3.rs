@@ -12,7 +12,8 @@
 //!   existed (`tests/data/pipeline/reference.json`, `case3` digests: the same inputs through
 //!   `bicmp run-tensors` of commit 8807e9c).
 //!
-//! The CPU run takes about a minute. The lavapipe run is the slowest test of the suite
+//! The CPU backend runs twice (Winograd convolutions: the bounds; the direct reference path:
+//! the bounds and the recorded bytes), about a minute each. The lavapipe run is the slowest test of the suite
 //! (several minutes on 2 cores); it runs in CI like every other test.
 
 use crate::common;
@@ -32,7 +33,9 @@ fn sha_f32(t: &[f32]) -> String {
     common::sha_bytes(&common::f32_bytes(t))
 }
 
-fn case3(backend: Backend, digest_key: Option<&str>) {
+/// Case 3 on `backend`; `cpu_prepare: false`: the CPU backend's reference path (direct
+/// convolutions), whose disparity is the recorded one byte for byte.
+fn case3(backend: Backend, cpu_prepare: bool, digest_key: Option<&str>) {
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(data("case1/expected.json")).unwrap())
             .unwrap();
@@ -65,6 +68,7 @@ fn case3(backend: Backend, digest_key: Option<&str>) {
         rectify_map: Some(common::case1_map_formula()),
     };
     let mut cfg = PipelineConfig::new(backend.clone(), Arc::new(Weights::seeded()));
+    cfg.compile.cpu_prepare = cpu_prepare;
     cfg.readback = Readback {
         warped_frame: false,
         inputs: true,
@@ -95,8 +99,9 @@ fn case3(backend: Backend, digest_key: Option<&str>) {
     let got = &p.disparity;
     let d = diff(got, &want.data);
     eprintln!(
-        "case 3 on {}: {d} ({:.1} s)",
+        "case 3 on {}{}: {d} ({:.1} s)",
         backend.describe(),
+        if cpu_prepare { "" } else { ", direct" },
         t.elapsed().as_secs_f64()
     );
     assert_eq!(got.len(), 480 * 640);
@@ -112,14 +117,21 @@ fn case3(backend: Backend, digest_key: Option<&str>) {
             "case 3 on {}: not byte-identical to bicmp before the pipeline",
             backend.describe()
         ),
-        None => eprintln!("note: case 3 byte-identity not checked on this machine"),
+        None => eprintln!("note: case 3 byte-identity not checked (no recorded digest applies to this backend and path here)"),
     }
 }
 
+/// The CPU backend as users run it (Winograd convolutions): the bounds.
 #[test]
 fn case3_final_disparity_cpu() {
+    case3(Backend::Cpu, true, None);
+}
+
+/// The CPU backend's reference path: the bounds and the recorded bytes.
+#[test]
+fn case3_final_disparity_cpu_direct() {
     let apply = pipeline_ref::cpu_digests_apply();
-    case3(Backend::Cpu, apply.then_some("cpu_disparity_sha256"));
+    case3(Backend::Cpu, false, apply.then_some("cpu_disparity_sha256"));
 }
 
 #[test]
@@ -129,5 +141,5 @@ fn case3_final_disparity_gpu() {
     };
     // The digest is lavapipe's (other devices round differently: the bounds hold them).
     let apply = pipeline_ref::gpu_digests_apply(&b);
-    case3(b, apply.then_some("lavapipe_disparity_sha256"));
+    case3(b, true, apply.then_some("lavapipe_disparity_sha256"));
 }

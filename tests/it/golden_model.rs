@@ -100,7 +100,9 @@ fn compare(
     failures
 }
 
-fn case2(backend: Backend) {
+/// Case 2 on `backend`; `cpu_prepare: false`: the CPU backend's reference paths (direct
+/// convolutions, no Winograd).
+fn case2(backend: Backend, cpu_prepare: bool) {
     let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
     let w = Weights::seeded();
     let model = Model::build(
@@ -117,6 +119,7 @@ fn case2(backend: Backend) {
     // test as a child with each family).
     let opts = bicmp::graph::CompileOptions {
         kernels: crate::subgroup_widths::test_policy(),
+        cpu_prepare,
         ..Default::default()
     };
     let mut runner = Runner::with_options(&backend, model, opts).unwrap();
@@ -127,7 +130,12 @@ fn case2(backend: Backend) {
         got.insert(format!("iter.pred.{k:02}"), p.clone());
     }
     got.insert("output.disparity".into(), out.disparity.clone());
-    let failures = compare(&r, &got, if backend.is_gpu() { "gpu" } else { "cpu" });
+    let label = match (backend.is_gpu(), cpu_prepare) {
+        (true, _) => "gpu",
+        (false, true) => "cpu",
+        (false, false) => "cpud",
+    };
+    let failures = compare(&r, &got, label);
     assert!(
         failures.is_empty(),
         "{} tensors out of tolerance on {}:\n{}",
@@ -139,7 +147,13 @@ fn case2(backend: Backend) {
 
 #[test]
 fn case2_every_stage_tensor_cpu() {
-    case2(Backend::Cpu);
+    case2(Backend::Cpu, true);
+}
+
+/// The CPU backend without its prepared fast paths (the direct convolutions everywhere).
+#[test]
+fn case2_every_stage_tensor_cpu_direct() {
+    case2(Backend::Cpu, false);
 }
 
 #[test]
@@ -147,7 +161,7 @@ fn case2_every_stage_tensor_gpu() {
     let Some(b) = bicmp::ops::harness::test_gpu() else {
         return;
     };
-    case2(b);
+    case2(b, true);
 }
 
 /// Without predictions or a dump, the mask head runs only on the last iteration of each stage:

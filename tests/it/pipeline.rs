@@ -244,6 +244,9 @@ fn sequence(root: &Path, out: &Path, extra: &[&str]) -> (i32, String, String) {
         out.to_str().unwrap(),
         "--backend",
         "cpu",
+        // the reference path: its files are compared with the recorded ones
+        "--cpu-conv",
+        "direct",
         "--exr",
         "--debug-crop",
         "100x70",

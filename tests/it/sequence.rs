@@ -88,6 +88,9 @@ fn sequence_args(seq: &Path, out: &Path, extra: &[&str]) -> Vec<String> {
         s(out),
         "--backend".into(),
         "cpu".into(),
+        // the reference path: its files are compared with the recorded ones
+        "--cpu-conv".into(),
+        "direct".into(),
     ];
     v.extend(extra.iter().map(|x| x.to_string()));
     v
@@ -183,6 +186,8 @@ fn full_size_run_writes_the_submission_format_and_matches_infer() {
         &s(&infer_exr),
         "--backend",
         "cpu",
+        "--cpu-conv",
+        "direct",
     ]
     .iter()
     .map(|x| x.to_string())
