@@ -23,11 +23,20 @@
 //! `G` (the weights, exact in f64), so `BT` and `AT` hold small integers and powers of two.
 //!
 //! The policy ([`choose`]) is fixed from measurements on the 2-vCPU AMD EPYC development
-//! machine (`benches/README.md`, "Winograd convolutions"): stride-1, dilation-1 3x3 layers
-//! take `F(4x4,3x3)` when `Cin` and `Cout` are at least [`MIN_CHANNELS`] (narrower layers are
-//! bound by the transforms, not the multiplies), 1x5 / 5x1 layers take the 1-D `F(4,5)`;
-//! everything else (strided, 7x7, 1x1, 3-D) keeps the direct path. `CompileOptions::
-//! cpu_prepare = false` (`bicmp bench --cpu-conv direct`) turns the whole thing off.
+//! machine (`benches/README.md`, "Winograd convolutions"; `speed::print_speed` and
+//! `drift::print_drift` here, golden case 2 per stage):
+//! - stride-1 3x3 layers with Cin and Cout >= [`MIN_CHANNELS_3X3`] (64) take `F(2x2,3x3)`:
+//!   1.1-2.3x faster than direct at the network's shapes, its error no larger than direct's;
+//!   narrower ones keep the direct path (32 -> 32 at 480x640: 0.97x, 16 -> 16: 0.77x, bound
+//!   by the transforms, not the multiplies);
+//! - `F(4x4,3x3)` is implemented and tested but not picked: 1.2-1.4x faster again, but its
+//!   drift does not fit the golden bounds with margin (see [`choose`]);
+//! - 1x5 / 5x1 layers with Cin and Cout >= [`MIN_CHANNELS`] (32) take the 1-D `F(4,5)`
+//!   (1.5-3x faster, golden drift no larger than direct's);
+//! - everything else (strided, 7x7, 1x1, 3-D) keeps the direct path.
+//!
+//! `CompileOptions::cpu_prepare = false` (`--cpu-conv direct` on the CLI) turns the whole
+//! thing off: every convolution then runs the direct path, bit for bit as before.
 
 use super::Geo;
 use crate::ops::Act;
@@ -38,8 +47,10 @@ use rayon::prelude::*;
 pub(crate) const BLOCK_VALUES: usize = 1 << 20;
 /// Fewest tiles per block (the GEMMs' N).
 const MIN_TILES: usize = 32;
-/// Layers narrower than this (in Cin or Cout) keep the direct path.
-pub(crate) const MIN_CHANNELS: usize = 16;
+/// 1x5 / 5x1 layers narrower than this (in Cin or Cout) keep the direct path.
+pub(crate) const MIN_CHANNELS: usize = 32;
+/// 3x3 layers narrower than this (in Cin or Cout) keep the direct path.
+pub(crate) const MIN_CHANNELS_3X3: usize = 64;
 
 /// One axis of a transform `F(M, r)`, `A = M + r - 1` points: `A - 1` finite ones and
 /// infinity. `bt` (input), `at` (output) in f32, `g` (weights, `r <= 8` taps) in f64.
@@ -200,13 +211,20 @@ impl Kind {
 
 /// The measured policy (module docs): the transform for the convolution `g`, or `None` for the
 /// direct path.
+///
+/// F(4x4,3x3) is never picked: it is 1.2-1.3x faster than F(2x2,3x3) at the network's 3x3
+/// shapes, but its error does not fit (case 2 intermediates rel_l2 up to 1.6e-5 with every 3x3
+/// layer on it, 1.2e-5 with only the Cin >= 256 ones, against the bound 2e-5 and 7.5e-6 on the
+/// direct path; the feature encoders' outputs `stage.*.image8` / `event8` lead).
 pub(crate) fn choose(g: &Geo) -> Option<Kind> {
-    if g.cin < MIN_CHANNELS || g.cout < MIN_CHANNELS {
-        return None;
+    let narrow = g.cin.min(g.cout);
+    if Kind::F2x2.fits(g) {
+        (narrow >= MIN_CHANNELS_3X3).then_some(Kind::F2x2)
+    } else if narrow >= MIN_CHANNELS {
+        [Kind::F4W, Kind::F4H].into_iter().find(|k| k.fits(g))
+    } else {
+        None
     }
-    [Kind::F4x4, Kind::F4W, Kind::F4H]
-        .into_iter()
-        .find(|k| k.fits(g))
 }
 
 /// Weights transformed for one [`Kind`]: `u[(xi * cout + co) * cin + ci]`.
@@ -841,8 +859,9 @@ mod exact {
         }
     }
 
-    /// The policy: stride-1 3x3 / 1x5 / 5x1 layers of 16+ channels; strided, 7x7, 1x1 and
-    /// narrow layers keep the direct path (no prepared data).
+    /// The policy: stride-1 3x3 layers of 64+ channels take F(2x2), 1x5 / 5x1 layers of 32+
+    /// channels the 1-D F(4,5); strided, 7x7, 1x1 and narrower layers keep the direct path
+    /// (no prepared data), and so do weights that are not graph constants.
     #[test]
     fn policy_takes_only_what_it_fits() {
         let prep = |op: &Conv2d, x: &[usize], w: &[usize]| {
@@ -850,33 +869,45 @@ mod exact {
             op.cpu_prepare(&[None, Some(&wt)], &[x, w])
                 .and_then(|p| p.downcast_ref::<WinoWeights>().map(|ww| ww.kind))
         };
-        let x = [1, 16, 9, 11];
+        let x = [1, 64, 9, 11];
         assert_eq!(
-            prep(&Conv2d::new(1, 1), &x, &[16, 16, 3, 3]),
-            Some(Kind::F4x4)
+            prep(&Conv2d::new(1, 1), &x, &[64, 64, 3, 3]),
+            Some(Kind::F2x2)
         );
         assert_eq!(
-            prep(&Conv2d::new(1, 0), &x, &[16, 16, 3, 3]),
-            Some(Kind::F4x4)
+            prep(&Conv2d::new(1, 0), &x, &[64, 64, 3, 3]),
+            Some(Kind::F2x2)
         );
         assert_eq!(
-            prep(&Conv2d::new(1, 0).pad2(0, 2), &x, &[16, 16, 1, 5]),
+            prep(&Conv2d::new(1, 1), &[1, 32, 9, 11], &[64, 32, 3, 3]),
+            None
+        );
+        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[32, 64, 3, 3]), None);
+        let x32 = [1, 32, 9, 11];
+        assert_eq!(
+            prep(&Conv2d::new(1, 0).pad2(0, 2), &x32, &[32, 32, 1, 5]),
             Some(Kind::F4W)
         );
         assert_eq!(
-            prep(&Conv2d::new(1, 0).pad2(2, 0), &x, &[16, 16, 5, 1]),
+            prep(&Conv2d::new(1, 0).pad2(2, 0), &x32, &[32, 32, 5, 1]),
             Some(Kind::F4H)
         );
-        assert_eq!(prep(&Conv2d::new(2, 1), &x, &[16, 16, 3, 3]), None);
-        assert_eq!(prep(&Conv2d::new(1, 3), &x, &[16, 16, 7, 7]), None);
-        assert_eq!(prep(&Conv2d::new(1, 0), &x, &[16, 16, 1, 1]), None);
         assert_eq!(
-            prep(&Conv2d::new(1, 1), &[1, 8, 9, 11], &[16, 8, 3, 3]),
+            prep(
+                &Conv2d::new(1, 0).pad2(0, 2),
+                &[1, 16, 9, 11],
+                &[32, 16, 1, 5]
+            ),
             None
         );
-        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[8, 16, 3, 3]), None);
-        // weights that are not a graph constant: nothing to prepare
-        let w = [16, 16, 3, 3];
+        assert_eq!(prep(&Conv2d::new(2, 1), &x, &[64, 64, 3, 3]), None);
+        assert_eq!(prep(&Conv2d::new(1, 3), &x, &[64, 64, 7, 7]), None);
+        assert_eq!(prep(&Conv2d::new(1, 0), &x, &[64, 64, 1, 1]), None);
+        assert_eq!(
+            prep(&Conv2d::new(2, 0).pad2(0, 2), &x32, &[32, 32, 1, 5]),
+            None
+        );
+        let w = [64, 64, 3, 3];
         assert!(Conv2d::new(1, 1)
             .cpu_prepare(&[None, None], &[&x, &w])
             .is_none());
@@ -889,7 +920,7 @@ mod exact {
     fn compiled_program_runs_the_prepared_weights() {
         let run = |op: Conv2d, w: &[usize], prepare: bool| {
             let case = Case::new(op.clone())
-                .input(&[2, 16, 11, 9], 1.0)
+                .input(&[2, 64, 11, 9], 1.0)
                 .constant(w, 0.3)
                 .constant(&[w[0]], 0.5);
             let b = case.build(3).unwrap();
@@ -922,7 +953,7 @@ mod exact {
             (got, direct, by_hand)
         };
         let op = Conv2d::new(1, 1).with_bias().act(Act::Relu);
-        let (got, direct, by_hand) = run(op.clone(), &[17, 16, 3, 3], true);
+        let (got, direct, by_hand) = run(op.clone(), &[65, 64, 3, 3], true);
         assert_eq!(
             got.data,
             by_hand.expect("a 3x3 16->17 layer is prepared").data
@@ -931,13 +962,89 @@ mod exact {
             got.data, direct.data,
             "the Winograd path gave the direct path's bits"
         );
-        let (got, direct, _) = run(op, &[17, 16, 3, 3], false);
+        let (got, direct, _) = run(op, &[65, 64, 3, 3], false);
         assert_eq!(got.data, direct.data);
         for prepare in [true, false] {
             let (got, direct, by_hand) =
-                run(Conv2d::new(2, 1).with_bias(), &[17, 16, 3, 3], prepare);
+                run(Conv2d::new(2, 1).with_bias(), &[65, 64, 3, 3], prepare);
             assert!(by_hand.is_none());
             assert_eq!(got.data, direct.data);
+        }
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    /// Times the direct path and every transform that fits at the network's 2-D shapes, in
+    /// one run, medians of 5 (`cargo test --release --lib winograd::speed -- --ignored
+    /// --nocapture`): where the policy's numbers come from. A measurement, not a test.
+    #[test]
+    #[ignore = "measurement: prints timings"]
+    fn print_speed() {
+        let mut rng = crate::ops::Rng::new(9);
+        // The stride-1 3x3 / 1x5 / 5x1 geometries of the network at 480x640 with the most
+        // time, then narrow ones.
+        let shapes: &[(usize, usize, usize, usize, (usize, usize))] = &[
+            (384, 256, 120, 160, (1, 5)),
+            (384, 256, 120, 160, (5, 1)),
+            (256, 192, 120, 160, (3, 3)),
+            (128, 256, 120, 160, (3, 3)),
+            (384, 128, 120, 160, (1, 5)),
+            (384, 128, 120, 160, (5, 1)),
+            (256, 128, 120, 160, (3, 3)),
+            (128, 128, 120, 160, (3, 3)),
+            (64, 64, 480, 640, (3, 3)),
+            (32, 32, 480, 640, (3, 3)),
+            (64, 32, 480, 640, (3, 3)),
+            (64, 64, 240, 320, (3, 3)),
+            (128, 64, 240, 320, (3, 3)),
+            (256, 256, 60, 80, (3, 3)),
+            (512, 256, 60, 80, (3, 3)),
+            (384, 256, 60, 80, (1, 5)),
+            (384, 128, 60, 80, (5, 1)),
+            (128, 256, 60, 80, (3, 3)),
+            (512, 512, 30, 40, (3, 3)),
+            (16, 16, 480, 640, (3, 3)),
+        ];
+        for &(cin, cout, h, w, k) in shapes {
+            let p = (k.0 / 2, k.1 / 2);
+            let x = rng.tensor(&[1, cin, h, w], 1.0);
+            let wt = rng.tensor(&[cout, cin, k.0, k.1], 0.1);
+            let g = super::super::conv_geo(&x.shape, &wt.shape, 4, [1; 3], [0, p.0, p.1]).unwrap();
+            let mut y = vec![0f32; cout * g.out_vox()];
+            let time = |f: &mut dyn FnMut()| {
+                f();
+                let mut t: Vec<f64> = (0..5)
+                    .map(|_| {
+                        let t0 = std::time::Instant::now();
+                        f();
+                        t0.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect();
+                t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                t[2]
+            };
+            let direct = time(&mut || super::super::conv_cpu(&g, &x.data, &wt.data, &mut y));
+            let mut line = format!(
+                "{cin}->{cout} {}x{} @{h}x{w}: direct {direct:.1} ms",
+                k.0, k.1
+            );
+            for kind in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H] {
+                if !kind.fits(&g) {
+                    continue;
+                }
+                let ww = transform_weights(kind, &wt.data, cout, cin);
+                let e = Epi {
+                    bias: None,
+                    res: None,
+                    act: Act::None,
+                };
+                let t = time(&mut || conv(&g, &x.data, &ww, e, &mut y));
+                line += &format!(", {kind:?} {t:.1} ms ({:.2}x)", direct / t);
+            }
+            println!("{line}");
         }
     }
 }
