@@ -539,7 +539,6 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         None => Weights::seeded(),
     };
     let (backend, why_backend) = a.backend.get_with_reason()?;
-    let policy = a.backend.policy()?;
     let setup = t_setup.elapsed();
     let (size, why) = choose_region(&backend, a.full, a.size, fw, fh)?;
     let region = Region::from_size(size, fw, fh).map_err(|e| e.context(&cal_name))?;

@@ -176,7 +176,8 @@ impl AxisT<8, 4> for F45 {
 pub(crate) enum Kind {
     /// F(2x2, 3x3).
     F2x2,
-    /// F(4x4, 3x3).
+    /// F(4x4, 3x3): measured and tested, not picked by the policy ([`choose`]).
+    #[allow(dead_code)]
     F4x4,
     /// F(4, 5) along W (1x5 kernels).
     F4W,
@@ -956,7 +957,7 @@ mod exact {
         let (got, direct, by_hand) = run(op.clone(), &[65, 64, 3, 3], true);
         assert_eq!(
             got.data,
-            by_hand.expect("a 3x3 16->17 layer is prepared").data
+            by_hand.expect("a 3x3 64->65 layer is prepared").data
         );
         assert_ne!(
             got.data, direct.data,
