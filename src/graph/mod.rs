@@ -121,7 +121,9 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     /// CPU only: data derived once, when the program is compiled, from the inputs that are
     /// graph constants (`constants[i]` is `Some` for those; `shapes` are every input's), e.g.
     /// transformed convolution weights. `None` (the default): the node runs [`Op::cpu`].
-    /// Skipped when `CompileOptions::cpu_prepare` is false.
+    /// Called only for nodes with a constant input, once per distinct (op, constants, input
+    /// shapes): nodes that repeat one (the GRU iterations) share the value. Skipped when
+    /// `CompileOptions::cpu_prepare` is false.
     fn cpu_prepare(
         &self,
         _constants: &[Option<&Tensor>],

@@ -69,8 +69,10 @@ enum Inner {
     Gpu(GpuProgram),
 }
 
-/// Every node's [`super::Op::cpu_prepare`] on its constant inputs.
+/// Every node's [`super::Op::cpu_prepare`] on its constant inputs. Nodes of the same op on
+/// the same constants and input shapes (the GRU iterations) share one prepared value.
 fn cpu_prepare(graph: &Graph) -> Vec<Option<super::Prepared>> {
+    let mut shared: HashMap<String, Option<super::Prepared>> = HashMap::new();
     graph
         .nodes
         .iter()
@@ -83,8 +85,21 @@ fn cpu_prepare(graph: &Graph) -> Vec<Option<super::Prepared>> {
                     _ => None,
                 })
                 .collect();
+            if consts.iter().all(Option::is_none) {
+                return None;
+            }
             let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| graph.shape(i)).collect();
-            n.op.cpu_prepare(&consts, &shapes)
+            let ids: Vec<Option<u32>> = n
+                .inputs
+                .iter()
+                .zip(&consts)
+                .map(|(i, c)| c.map(|_| i.0))
+                .collect();
+            let key = format!("{:?} {ids:?} {shapes:?}", n.op);
+            shared
+                .entry(key)
+                .or_insert_with(|| n.op.cpu_prepare(&consts, &shapes))
+                .clone()
         })
         .collect()
 }

@@ -26,7 +26,7 @@
 //! machine (`benches/README.md`, "Winograd convolutions"; `speed::print_speed` and
 //! `drift::print_drift` here, golden case 2 per stage):
 //! - stride-1 3x3 layers with Cin and Cout >= [`MIN_CHANNELS_3X3`] (64) take `F(2x2,3x3)`:
-//!   1.1-2.3x faster than direct at the network's shapes, its error no larger than direct's;
+//!   1.0-2.3x faster than direct at the network's shapes, its error no larger than direct's;
 //!   narrower ones keep the direct path (32 -> 32 at 480x640: 0.97x, 16 -> 16: 0.77x, bound
 //!   by the transforms, not the multiplies);
 //! - `F(4x4,3x3)` is implemented and tested but not picked: 1.2-1.4x faster again, but its
