@@ -46,6 +46,12 @@ pub struct BackendArg {
     /// yet).
     #[arg(long, default_value = "f32", value_parser = ["f32", "f16"])]
     pub precision: String,
+    /// Convolutions of the cpu backend: winograd (stride-1 3x3, 1x5 and 5x1 layers through
+    /// Winograd transforms of weights transformed once at compile time) or direct (every op's
+    /// reference path: the outputs of earlier versions bit for bit). The gpu backend ignores
+    /// it.
+    #[arg(long, default_value = "winograd", value_parser = ["winograd", "direct"])]
+    pub cpu_conv: String,
     #[command(flatten)]
     pub tune: TuneCacheArg,
 }
@@ -121,11 +127,13 @@ impl TuneCacheArg {
 }
 
 impl BackendArg {
-    /// The compile options of `--kernels`, `--precision` and the tuning cache on `backend`.
+    /// The compile options of `--kernels`, `--precision`, `--cpu-conv` and the tuning cache on
+    /// `backend`.
     pub fn compile_options(&self, backend: &Backend) -> Result<crate::graph::CompileOptions> {
         Ok(crate::graph::CompileOptions {
             kernels: self.policy()?,
             tuning: self.tune.load(backend),
+            cpu_prepare: self.cpu_conv != "direct",
             ..Default::default()
         })
     }

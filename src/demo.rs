@@ -539,7 +539,6 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         None => Weights::seeded(),
     };
     let (backend, why_backend) = a.backend.get_with_reason()?;
-    let policy = a.backend.policy()?;
     let setup = t_setup.elapsed();
     let (size, why) = choose_region(&backend, a.full, a.size, fw, fh)?;
     let region = Region::from_size(size, fw, fh).map_err(|e| e.context(&cal_name))?;
@@ -569,8 +568,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 
     let mut cfg = PipelineConfig::new(backend.clone(), Arc::new(weights));
     cfg.size = size;
-    cfg.compile.kernels = policy;
-    cfg.compile.tuning = a.backend.tune.load(&cfg.backend);
+    cfg.compile = a.backend.compile_options(&cfg.backend)?;
     cfg.readback = Readback {
         warped_frame: true,
         inputs: true,

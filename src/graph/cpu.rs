@@ -11,7 +11,7 @@
 //! so the memory held never exceeds the live peak the run reports. A pooled buffer is zero-filled before reuse unless
 //! the op writes every output value ([`super::Op::cpu_writes_all`]).
 
-use super::{Graph, TensorId, TensorKind};
+use super::{Graph, Prepared, TensorId, TensorKind};
 use crate::bail;
 use crate::error::Result;
 use crate::tensor::Tensor;
@@ -46,20 +46,23 @@ pub struct CpuRun {
 pub type Observe<'a> = Option<&'a mut dyn FnMut(usize, &[(TensorId, &Tensor)])>;
 
 /// Run the graph on the CPU. `observe(node_index, outputs)` is called after every node (debug
-/// dumps); tensors in `keep` and the graph outputs are returned.
+/// dumps); tensors in `keep` and the graph outputs are returned. `prepared[node]`: what the
+/// node's op prepared at compile time ([`super::Op::cpu_prepare`]; empty: nothing).
 pub fn run(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
+    prepared: &[Option<Prepared>],
     keep: &[TensorId],
     observe: Observe<'_>,
 ) -> Result<CpuRun> {
-    run_pooled(g, inputs, keep, observe, POOL_MIN_BYTES)
+    run_pooled(g, inputs, prepared, keep, observe, POOL_MIN_BYTES)
 }
 
 /// [`run`] with a pool keeping buffers of at least `pool_min` bytes.
 fn run_pooled(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
+    prepared: &[Option<Prepared>],
     keep: &[TensorId],
     mut observe: Observe<'_>,
     pool_min: u64,
@@ -108,7 +111,10 @@ fn run_pooled(
                         .expect("graph order: value read before it was produced"),
                 })
                 .collect();
-            node.op.cpu(&ins, &mut outs);
+            match prepared.get(ni).and_then(Option::as_ref) {
+                Some(p) => node.op.cpu_prepared(&ins, p, &mut outs),
+                None => node.op.cpu(&ins, &mut outs),
+            }
         }
         node_seconds.push(t0.elapsed().as_secs_f64());
         for (&o, t) in node.outputs.iter().zip(outs) {
@@ -344,7 +350,7 @@ mod tests {
         g.mark_output(f);
         let xv = rng.tensor(&[1, 2, 4, 6, 6], 1.0);
         // Every buffer may be pooled.
-        let r = run_pooled(&g, &HashMap::from([(x, xv.clone())]), &[], None, 1).unwrap();
+        let r = run_pooled(&g, &HashMap::from([(x, xv.clone())]), &[], &[], None, 1).unwrap();
         let wv = match &g.tensors[w.idx()].kind {
             TensorKind::Constant(c) => c.clone(),
             _ => unreachable!(),

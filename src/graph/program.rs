@@ -29,6 +29,10 @@ pub struct CompileOptions {
     /// loaded at the CLI edge by [`crate::tune::load_for`]); `None`: the adapter class's
     /// defaults. Entries that the adapter or the policy cannot run are not used.
     pub tuning: Option<Arc<crate::tune::TuneTable>>,
+    /// CPU only: let ops derive data from their constants once, at compile time, and run
+    /// their fast paths on it ([`super::Op::cpu_prepare`]: the Winograd convolutions); false:
+    /// every op runs its reference path (the direct convolutions; before/after measurements).
+    pub cpu_prepare: bool,
 }
 
 impl Default for CompileOptions {
@@ -40,6 +44,7 @@ impl Default for CompileOptions {
             max_arena_bytes: None,
             kernels: Default::default(),
             tuning: None,
+            cpu_prepare: true,
         }
     }
 }
@@ -64,10 +69,47 @@ pub struct ProgramStats {
 enum Inner {
     Cpu {
         inputs: HashMap<TensorId, Tensor>,
+        /// Per node: what its op prepared at compile time.
+        prepared: Vec<Option<super::Prepared>>,
         values: HashMap<TensorId, Tensor>,
         peak: u64,
     },
     Gpu(GpuProgram),
+}
+
+/// Every node's [`super::Op::cpu_prepare`] on its constant inputs. Nodes of the same op on
+/// the same constants and input shapes (the GRU iterations) share one prepared value.
+fn cpu_prepare(graph: &Graph) -> Vec<Option<super::Prepared>> {
+    let mut shared: HashMap<String, Option<super::Prepared>> = HashMap::new();
+    graph
+        .nodes
+        .iter()
+        .map(|n| {
+            let consts: Vec<Option<&Tensor>> = n
+                .inputs
+                .iter()
+                .map(|&i| match &graph.tensors[i.idx()].kind {
+                    TensorKind::Constant(c) => Some(c.as_ref()),
+                    _ => None,
+                })
+                .collect();
+            if consts.iter().all(Option::is_none) {
+                return None;
+            }
+            let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| graph.shape(i)).collect();
+            let ids: Vec<Option<u32>> = n
+                .inputs
+                .iter()
+                .zip(&consts)
+                .map(|(i, c)| c.map(|_| i.0))
+                .collect();
+            let key = format!("{:?} {ids:?} {shapes:?}", n.op);
+            shared
+                .entry(key)
+                .or_insert_with(|| n.op.cpu_prepare(&consts, &shapes))
+                .clone()
+        })
+        .collect()
 }
 
 pub struct Program {
@@ -81,6 +123,11 @@ impl Program {
         let inner = match backend {
             Backend::Cpu => Inner::Cpu {
                 inputs: HashMap::new(),
+                prepared: if opts.cpu_prepare {
+                    cpu_prepare(&graph)
+                } else {
+                    Vec::new()
+                },
                 values: HashMap::new(),
                 peak: 0,
             },
@@ -136,13 +183,14 @@ impl Program {
     ) -> Result<Vec<f64>> {
         let Inner::Cpu {
             inputs,
+            prepared,
             values,
             peak,
         } = &mut self.inner
         else {
             bail!("internal: a CPU run of a GPU program");
         };
-        let r = super::cpu::run(&self.graph, inputs, &self.keep, observe)?;
+        let r = super::cpu::run(&self.graph, inputs, prepared, &self.keep, observe)?;
         *values = r.values;
         *peak = r.peak_bytes;
         Ok(r.node_seconds)

@@ -100,11 +100,14 @@ fn compare(
     failures
 }
 
-fn case2(backend: Backend) {
+/// Case 2 on `backend`; `cpu_prepare: false`: the CPU backend's reference paths (direct
+/// convolutions, no Winograd).
+fn case2(backend: Backend, cpu_prepare: bool) {
     // The kernel family from BICMP_TEST_KERNELS (auto by default; subgroup_widths runs this
     // test as a child with each family).
     let opts = bicmp::graph::CompileOptions {
         kernels: crate::subgroup_widths::test_policy(),
+        cpu_prepare,
         ..Default::default()
     };
     case2_with(backend, opts);
@@ -124,6 +127,7 @@ fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::gr
         },
     )
     .unwrap();
+    let cpu_prepare = opts.cpu_prepare;
     let mut runner = Runner::with_options(&backend, model, opts).unwrap();
     let out = runner.run(&inputs_from(&r)).unwrap();
     assert_eq!(out.predictions.len(), 12);
@@ -132,7 +136,12 @@ fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::gr
         got.insert(format!("iter.pred.{k:02}"), p.clone());
     }
     got.insert("output.disparity".into(), out.disparity.clone());
-    let failures = compare(&r, &got, if backend.is_gpu() { "gpu" } else { "cpu" });
+    let label = match (backend.is_gpu(), cpu_prepare) {
+        (true, _) => "gpu",
+        (false, true) => "cpu",
+        (false, false) => "cpud",
+    };
+    let failures = compare(&r, &got, label);
     assert!(
         failures.is_empty(),
         "{} tensors out of tolerance on {}:\n{}",
@@ -200,7 +209,13 @@ fn case2_every_stage_tensor_gpu_with_a_cache_of_non_default_configurations() {
 
 #[test]
 fn case2_every_stage_tensor_cpu() {
-    case2(Backend::Cpu);
+    case2(Backend::Cpu, true);
+}
+
+/// The CPU backend without its prepared fast paths (the direct convolutions everywhere).
+#[test]
+fn case2_every_stage_tensor_cpu_direct() {
+    case2(Backend::Cpu, false);
 }
 
 #[test]
@@ -208,7 +223,7 @@ fn case2_every_stage_tensor_gpu() {
     let Some(b) = bicmp::ops::harness::test_gpu() else {
         return;
     };
-    case2(b);
+    case2(b, true);
 }
 
 /// Without predictions or a dump, the mask head runs only on the last iteration of each stage:
