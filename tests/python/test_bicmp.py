@@ -918,6 +918,9 @@ def test_ctrl_c_interrupts_infer_between_stages(tmp_path):
     script.write_text(textwrap.dedent(f"""
         import os, signal, threading, time, sys
         import bicmp
+        # Python's own SIGINT handler, also where this process inherited SIGINT ignored (a
+        # background job of a non-interactive shell), where Python installs none.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         m = bicmp.Model.seeded(backend="cpu")
         def interrupt():
             time.sleep(0.3)
