@@ -158,13 +158,9 @@ fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::gr
 /// subgroup family, which is several times faster on lavapipe), written to a file and read
 /// back as the CLI does: the program reports every shape tuned and every stage tensor holds
 /// its golden bound.
-#[test]
-fn case2_every_stage_tensor_gpu_with_a_cache_of_non_default_configurations() {
+fn case2_gpu_with_a_cache_of_non_default_configurations(b: Backend) {
     use bicmp::gpu::{KernelFamily, KernelPolicy};
     use bicmp::ops::conv::config::{candidates, ConvConfig, ConvShape};
-    let Some(b) = bicmp::ops::harness::test_gpu() else {
-        return;
-    };
     let Backend::Gpu(g) = &b else { unreachable!() };
     let model = Model::build(&Weights::seeded(), 80, 144, &ModelOptions::default()).unwrap();
     let shapes = bicmp::graph::record::conv_shapes(g, &model.graph, &Default::default()).unwrap();
@@ -218,12 +214,22 @@ fn case2_every_stage_tensor_cpu_direct() {
     case2(Backend::Cpu, false);
 }
 
+/// Case 2 on the GPU. Run plainly (CI): with the tuning cache of non-default configurations
+/// above, so that one lavapipe run of the network checks both the cache and the golden bounds
+/// (the defaults run the whole network in case 3, the demo and the sequence tests, and every
+/// candidate is bit-identical to the default op by op in
+/// `every_candidate_matches_cpu_with_guard_words`). As a child of `subgroup_widths`
+/// (`BICMP_TEST_KERNELS` set): the defaults of that kernel family.
 #[test]
 fn case2_every_stage_tensor_gpu() {
     let Some(b) = bicmp::ops::harness::test_gpu() else {
         return;
     };
-    case2(b, true);
+    if std::env::var_os("BICMP_TEST_KERNELS").is_some() {
+        case2(b, true);
+    } else {
+        case2_gpu_with_a_cache_of_non_default_configurations(b);
+    }
 }
 
 /// Without predictions or a dump, the mask head runs only on the last iteration of each stage:
