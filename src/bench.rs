@@ -138,6 +138,8 @@ pub struct ModelBench {
     pub width: usize,
     pub compile_s: f64,
     pub times_s: Vec<f64>,
+    /// Seconds of the graph build alone (`compile_s` includes it).
+    pub build_s: f64,
     pub stages: Vec<(String, f64, u64)>,
     pub activation_bytes: u64,
     pub live_peak_bytes: u64,
@@ -146,6 +148,65 @@ pub struct ModelBench {
     pub dispatches: usize,
     /// GPU: distinct convolution shapes, and how many a tuning cache's entry served.
     pub conv_shapes: (usize, usize),
+    pub memory: MemoryReport,
+}
+
+/// Where the memory of a `bench model` process goes (bytes): what bicmp counts, and the
+/// process's resident set at each step (`None` without `/proc/self/status`).
+#[derive(Clone, Debug, Default)]
+pub struct MemoryReport {
+    /// The loaded weights the caller holds (all their values).
+    pub weights_bytes: u64,
+    /// Of the graph's constants, those that share their values with the loaded weights.
+    pub constants_shared_bytes: u64,
+    /// CPU: transformed weights prepared at compile time.
+    pub prepared_bytes: u64,
+    /// CPU: graph constants that only prepared nodes read (a CPU run does not touch them).
+    pub prepared_raw_bytes: u64,
+    /// CPU: the most the executor's buffer pool held.
+    pub pool_peak_bytes: u64,
+    /// Resident set when the benchmark started (the weights loaded), after the graph was
+    /// built, after it was compiled, and the peak of the whole process so far at the end.
+    pub rss_start: Option<u64>,
+    pub rss_built: Option<u64>,
+    pub rss_compiled: Option<u64>,
+    pub rss_peak: Option<u64>,
+}
+
+/// The process's resident set size and its peak so far (`VmRSS`, `VmHWM` of
+/// `/proc/self/status`), in bytes; `None` where that file is absent or unreadable.
+pub fn process_rss() -> Option<(u64, u64)> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |name: &str| -> Option<u64> {
+        let line = s.lines().find(|l| l.starts_with(name))?;
+        let kb: u64 = line[name.len()..]
+            .trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse()
+            .ok()?;
+        Some(kb * 1024)
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
+}
+
+/// Bytes of the graph's constants whose values are the loaded weights' own (shared, not
+/// copied).
+fn shared_constant_bytes(g: &crate::graph::Graph, weights: &crate::weights::Weights) -> u64 {
+    let ptrs: std::collections::HashSet<usize> = weights
+        .iter()
+        .filter(|(_, t)| !t.data.is_empty())
+        .map(|(_, t)| t.data.as_ptr() as usize)
+        .collect();
+    g.tensors
+        .iter()
+        .filter_map(|t| match &t.kind {
+            crate::graph::TensorKind::Constant(c) => Some(c),
+            _ => None,
+        })
+        .filter(|c| ptrs.contains(&(c.data.as_ptr() as usize)))
+        .map(|c| c.data.len() as u64 * 4)
+        .sum()
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -164,12 +225,17 @@ pub fn run_model(
         Backend::Cpu if opts.cpu_prepare => "cpu",
         Backend::Cpu => "cpu (direct)",
     };
+    let rss_start = process_rss().map(|r| r.0);
     let t = Instant::now();
     let model = Model::build(weights, h, w, &ModelOptions::default())?;
+    let rss_built = process_rss().map(|r| r.0);
+    let build_s = t.elapsed().as_secs_f64();
     let gmac = model.graph.macs() as f64 / 1e9;
+    let constants_shared_bytes = shared_constant_bytes(&model.graph, weights);
     let policy = opts.kernels;
     let mut runner = Runner::with_options(backend, model, opts)?;
     let compile_s = t.elapsed().as_secs_f64();
+    let rss_compiled = process_rss().map(|r| r.0);
     let mut rng = Rng::new(3);
     let inputs = Inputs {
         image: rng.tensor(&[1, 3, h, w], 1.0),
@@ -236,6 +302,7 @@ pub fn run_model(
         family,
         height: h,
         width: w,
+        build_s,
         compile_s,
         times_s,
         stages,
@@ -245,6 +312,17 @@ pub fn run_model(
         gmac,
         dispatches: st.dispatches,
         conv_shapes: (st.conv_shapes, st.conv_shapes_tuned),
+        memory: MemoryReport {
+            weights_bytes: weights.numel() as u64 * 4,
+            constants_shared_bytes,
+            prepared_bytes: st.prepared_bytes,
+            prepared_raw_bytes: st.prepared_raw_bytes,
+            pool_peak_bytes: st.pool_peak_bytes,
+            rss_start,
+            rss_built,
+            rss_compiled,
+            rss_peak: process_rss().map(|r| r.1),
+        },
     })
 }
 
@@ -279,6 +357,18 @@ impl ModelBench {
             "gmac": self.gmac,
             "gflops": 2.0 * self.gmac / self.median(),
             "compile_s": self.compile_s,
+            "build_s": self.build_s,
+            "memory": {
+                "weights_bytes": self.memory.weights_bytes,
+                "constants_shared_bytes": self.memory.constants_shared_bytes,
+                "prepared_bytes": self.memory.prepared_bytes,
+                "prepared_raw_bytes": self.memory.prepared_raw_bytes,
+                "pool_peak_bytes": self.memory.pool_peak_bytes,
+                "rss_start_bytes": self.memory.rss_start,
+                "rss_built_bytes": self.memory.rss_built,
+                "rss_compiled_bytes": self.memory.rss_compiled,
+                "rss_peak_bytes": self.memory.rss_peak,
+            },
             "stages": self.stages.iter().map(|(name, s, macs)| serde_json::json!({
                 "name": name, "seconds": s, "gmac": *macs as f64 / 1e9,
             })).collect::<Vec<_>>(),
@@ -302,13 +392,14 @@ impl ModelBench {
             self.policy.precision.name()
         );
         println!(
-            "  forward: median {:.3} s over {} runs (min {:.3} s), {:.1} GMAC -> {:.1} GFLOP/s; build+compile {:.2} s",
+            "  forward: median {:.3} s over {} runs (min {:.3} s), {:.1} GMAC -> {:.1} GFLOP/s; build+compile {:.2} s (build {:.2} s)",
             med,
             self.times_s.len(),
             self.times_s.iter().cloned().fold(f64::INFINITY, f64::min),
             self.gmac,
             2.0 * self.gmac / med,
-            self.compile_s
+            self.compile_s,
+            self.build_s
         );
         println!(
             "  memory: activations {} (memory plan; live peak {}), weights {}, {} dispatches",
@@ -316,6 +407,25 @@ impl ModelBench {
             fmt_bytes(self.live_peak_bytes),
             fmt_bytes(self.constant_bytes),
             self.dispatches
+        );
+        let m = &self.memory;
+        if self.backend.starts_with("cpu") {
+            println!(
+                "  cpu memory: loaded weights {} ({} of the graph's weights shared with them), prepared {} (raw weights only prepared nodes read: {}), pool peak {}",
+                fmt_bytes(m.weights_bytes),
+                fmt_bytes(m.constants_shared_bytes),
+                fmt_bytes(m.prepared_bytes),
+                fmt_bytes(m.prepared_raw_bytes),
+                fmt_bytes(m.pool_peak_bytes)
+            );
+        }
+        let rss = |r: Option<u64>| r.map_or("?".to_string(), fmt_bytes);
+        println!(
+            "  process resident set: {} at start, {} built, {} compiled, peak {}",
+            rss(m.rss_start),
+            rss(m.rss_built),
+            rss(m.rss_compiled),
+            rss(m.rss_peak)
         );
         if self.conv_shapes.0 > 0 {
             println!(

@@ -163,6 +163,12 @@ struct BenchArgs {
     /// case both ways, one after the other; `model`: a direct run, then a Winograd one).
     #[arg(long, default_value = "winograd", value_parser = ["winograd", "direct", "both"])]
     cpu_conv: String,
+    /// The cpu backend's transformed (Winograd) weights: prepared in every run, each held
+    /// only while the layers using it run (`run`, the default: ~300 MiB less memory, the
+    /// transforms redone each run), or once at compile time and kept (`compile`); the
+    /// results are bit-identical.
+    #[arg(long, default_value = "run", value_parser = ["compile", "run"])]
+    cpu_prepare: String,
 }
 
 fn info(t: &bicmp::cli::TuneCacheArg) -> bicmp::Result<()> {
@@ -326,6 +332,7 @@ fn bench(a: BenchArgs) -> bicmp::Result<()> {
             .iter()
             .map(|&cpu_prepare| bicmp::graph::CompileOptions {
                 cpu_prepare,
+                cpu_prepare_per_run: a.cpu_prepare == "run",
                 ..base.clone()
             })
             .collect()

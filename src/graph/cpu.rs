@@ -38,6 +38,10 @@ pub struct CpuRun {
     pub values: HashMap<TensorId, Tensor>,
     /// Largest sum of live activation bytes seen during the run.
     pub peak_bytes: u64,
+    /// Most bytes the buffer pool held at once.
+    pub pool_peak_bytes: u64,
+    /// [`Prep::PerRun`]: the most bytes of prepared values held at once.
+    pub prepared_peak_bytes: u64,
     /// Wall-clock seconds of every node.
     pub node_seconds: Vec<f64>,
 }
@@ -46,23 +50,103 @@ pub struct CpuRun {
 pub type Observe<'a> = Option<&'a mut dyn FnMut(usize, &[(TensorId, &Tensor)])>;
 
 /// Run the graph on the CPU. `observe(node_index, outputs)` is called after every node (debug
-/// dumps); tensors in `keep` and the graph outputs are returned. `prepared[node]`: what the
-/// node's op prepared at compile time ([`super::Op::cpu_prepare`]; empty: nothing).
+/// dumps); tensors in `keep` and the graph outputs are returned. `prepared`: what the nodes
+/// run with, prepared at compile time or in this run ([`Prep`]).
 pub fn run(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
-    prepared: &[Option<Prepared>],
+    prepared: &Prep,
     keep: &[TensorId],
     observe: Observe<'_>,
 ) -> Result<CpuRun> {
     run_pooled(g, inputs, prepared, keep, observe, POOL_MIN_BYTES)
 }
 
+/// What the CPU executor runs the nodes with ([`super::Op::cpu_prepare`]).
+#[derive(Clone, Default)]
+pub enum Prep {
+    /// Every node runs [`super::Op::cpu`].
+    #[default]
+    Off,
+    /// Prepared once, at compile time, and kept: per node (shared by the nodes of a group).
+    Kept(Vec<Option<Prepared>>),
+    /// Prepared in every run, when the first node of its group runs, and dropped after the
+    /// group's last node (like a value): the memory of the prepared data is held only while
+    /// it is used, at the cost of preparing it each run.
+    PerRun(Groups),
+}
+
+/// Nodes that share one prepared value: the same op on the same constants and input shapes
+/// (the GRU iterations).
+#[derive(Clone, Default)]
+pub struct Groups {
+    /// Per node: its group (nodes with a constant input), else `None`.
+    pub of: Vec<Option<usize>>,
+    /// Per group: the index of its last node.
+    pub last: Vec<usize>,
+}
+
+impl Groups {
+    /// The groups of `g`'s nodes with a constant input.
+    pub fn of(g: &Graph) -> Groups {
+        let mut keys: HashMap<String, usize> = HashMap::new();
+        let mut groups = Groups::default();
+        for (ni, n) in g.nodes.iter().enumerate() {
+            let consts: Vec<Option<u32>> = n
+                .inputs
+                .iter()
+                .map(|&i| matches!(g.tensors[i.idx()].kind, TensorKind::Constant(_)).then_some(i.0))
+                .collect();
+            if consts.iter().all(Option::is_none) {
+                groups.of.push(None);
+                continue;
+            }
+            let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| g.shape(i)).collect();
+            let key = format!("{:?} {consts:?} {shapes:?}", n.op);
+            let next = groups.last.len();
+            let k = *keys.entry(key).or_insert(next);
+            if k == next {
+                groups.last.push(ni);
+            }
+            groups.last[k] = ni;
+            groups.of.push(Some(k));
+        }
+        groups
+    }
+
+    /// What the first node of each group prepares, for every node (compile-time preparing).
+    pub fn prepare_all(&self, g: &Graph) -> Vec<Option<Prepared>> {
+        let mut made: Vec<Option<Option<Prepared>>> = vec![None; self.last.len()];
+        g.nodes
+            .iter()
+            .zip(&self.of)
+            .map(|(n, grp)| {
+                let k = (*grp)?;
+                made[k].get_or_insert_with(|| prepare(g, n)).clone()
+            })
+            .collect()
+    }
+}
+
+/// The node's [`super::Op::cpu_prepare`] on its constant inputs.
+fn prepare(g: &Graph, n: &super::Node) -> Option<Prepared> {
+    let consts: Vec<Option<&Tensor>> = n
+        .inputs
+        .iter()
+        .map(|&i| match &g.tensors[i.idx()].kind {
+            TensorKind::Constant(c) => Some(c.as_ref()),
+            _ => None,
+        })
+        .collect();
+    let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| g.shape(i)).collect();
+    n.op.cpu_prepare(&consts, &shapes)
+}
+
 /// [`run`] with a pool keeping buffers of at least `pool_min` bytes.
 fn run_pooled(
     g: &Graph,
     inputs: &HashMap<TensorId, Tensor>,
-    prepared: &[Option<Prepared>],
+    prepared: &Prep,
     keep: &[TensorId],
     mut observe: Observe<'_>,
     pool_min: u64,
@@ -77,10 +161,18 @@ fn run_pooled(
             bail!("input '{}' was not set", info.name)
         };
         g.check_input(id, &t.shape)?;
+        // Read where the caller holds it (no copy); counted as live until its last reader,
+        // as the GPU memory plan counts it.
         live += info.bytes();
-        vals.insert(id, t.clone());
     }
     let mut node_seconds = Vec::with_capacity(g.nodes.len());
+    // Prep::PerRun: each group's prepared value while it is in use, and its bytes.
+    let groups = match prepared {
+        Prep::PerRun(groups) => groups.last.len(),
+        _ => 0,
+    };
+    let mut made: Vec<Option<Option<Prepared>>> = vec![None; groups];
+    let (mut prepared_live, mut prepared_peak) = (0u64, 0u64);
     let mut pool = Pool {
         min_bytes: pool_min,
         ..Pool::default()
@@ -106,14 +198,36 @@ fn run_pooled(
                 .iter()
                 .map(|&i| match &g.tensors[i.idx()].kind {
                     TensorKind::Constant(c) => c.as_ref(),
-                    _ => vals
+                    TensorKind::Input => &inputs[&i],
+                    TensorKind::Value => vals
                         .get(&i)
                         .expect("graph order: value read before it was produced"),
                 })
                 .collect();
-            match prepared.get(ni).and_then(Option::as_ref) {
+            let p = match prepared {
+                Prep::Off => None,
+                Prep::Kept(p) => p.get(ni).cloned().flatten(),
+                Prep::PerRun(groups) => groups.of[ni].and_then(|k| {
+                    let p = made[k].get_or_insert_with(|| {
+                        let p = prepare(g, node);
+                        let b = p.as_ref().map_or(0, |p| node.op.cpu_prepared_bytes(p));
+                        prepared_live += b;
+                        prepared_peak = prepared_peak.max(prepared_live);
+                        p
+                    });
+                    p.clone()
+                }),
+            };
+            match &p {
                 Some(p) => node.op.cpu_prepared(&ins, p, &mut outs),
                 None => node.op.cpu(&ins, &mut outs),
+            }
+            if let Prep::PerRun(groups) = prepared {
+                if let Some(k) = groups.of[ni].filter(|&k| groups.last[k] == ni) {
+                    if let Some(Some(p)) = made[k].take() {
+                        prepared_live -= node.op.cpu_prepared_bytes(&p);
+                    }
+                }
             }
         }
         node_seconds.push(t0.elapsed().as_secs_f64());
@@ -127,11 +241,20 @@ fn run_pooled(
                 node.outputs.iter().map(|&o| (o, &vals[&o])).collect();
             f(ni, &v);
         }
+        let mut done = Vec::new(); // an input read twice by this node ends once
         for &t in node.inputs.iter().chain(&node.outputs) {
-            if last[t.idx()] == ni && !matches!(g.tensors[t.idx()].kind, TensorKind::Constant(_)) {
-                if let Some(v) = vals.remove(&t) {
-                    live -= g.tensors[t.idx()].bytes();
-                    pool.put(v.data, peak.saturating_sub(live));
+            if last[t.idx()] != ni || done.contains(&t) {
+                continue;
+            }
+            done.push(t);
+            match g.tensors[t.idx()].kind {
+                TensorKind::Constant(_) => {}
+                TensorKind::Input => live -= g.tensors[t.idx()].bytes(),
+                TensorKind::Value => {
+                    if let Some(v) = vals.remove(&t) {
+                        live -= g.tensors[t.idx()].bytes();
+                        pool.put(v.data, peak.saturating_sub(live));
+                    }
                 }
             }
         }
@@ -139,6 +262,8 @@ fn run_pooled(
     Ok(CpuRun {
         values: vals,
         peak_bytes: peak,
+        pool_peak_bytes: pool.peak,
+        prepared_peak_bytes: prepared_peak,
         node_seconds,
     })
 }
@@ -155,6 +280,8 @@ struct Pool {
     bytes: u64,
     /// Smallest buffer kept ([`POOL_MIN_BYTES`] in [`run`]).
     min_bytes: u64,
+    /// Most bytes held at once.
+    peak: u64,
 }
 
 impl Pool {
@@ -196,6 +323,7 @@ impl Pool {
             return;
         }
         self.bytes += b;
+        self.peak = self.peak.max(self.bytes);
         self.free.entry(data.len()).or_default().push(data);
     }
 }
@@ -292,6 +420,74 @@ mod tests {
         assert!(!ConvTranspose3d::new().cpu_writes_all());
     }
 
+    /// Preparing per run gives the bits of preparing at compile time, holds a group's value
+    /// from its first node to its last only (two nodes on one weight share one value), and
+    /// holds less at once than the compiled program keeps.
+    #[test]
+    fn per_run_preparation_gives_the_same_bits_and_holds_each_value_while_used() {
+        use crate::graph::{Backend, CompileOptions, Program};
+        let mut rng = Rng::new(8);
+        let mut g = Graph::new();
+        let shape = [1, 64, 7, 9];
+        let x = g.input("x", &shape);
+        let w: Vec<TensorId> = (0..3)
+            .map(|k| g.constant(&format!("w{k}"), rng.tensor(&[64, 64, 3, 3], 0.05)))
+            .collect();
+        // a (w0) -> b (w1) -> c (w0 again: a's group) -> d (w2)
+        let a = g.op1("a", Conv2d::new(1, 1), &[x, w[0]]).unwrap();
+        let b = g.op1("b", Conv2d::new(1, 1), &[a, w[1]]).unwrap();
+        let c = g.op1("c", Conv2d::new(1, 1), &[b, w[0]]).unwrap();
+        let d = g.op1("d", Conv2d::new(1, 1), &[c, w[2]]).unwrap();
+        g.mark_output(d);
+        let groups = Groups::of(&g);
+        assert_eq!(groups.of, [Some(0), Some(1), Some(0), Some(2)]);
+        assert_eq!(groups.last, [2, 1, 3]);
+        let g = std::sync::Arc::new(g);
+        let xv = rng.tensor(&shape, 1.0);
+        let run = |per_run: bool| {
+            let opts = CompileOptions {
+                cpu_prepare_per_run: per_run,
+                ..Default::default()
+            };
+            let mut p = Program::compile(&Backend::Cpu, g.clone(), opts).unwrap();
+            p.set_input(x, &xv).unwrap();
+            p.run().unwrap();
+            p.run().unwrap(); // a second run prepares again
+            (p.read(d).unwrap(), p.stats())
+        };
+        let (kept, ks) = run(false);
+        let (per, ps) = run(true);
+        assert!(kept
+            .data
+            .iter()
+            .zip(&per.data)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        // Each 64x64 3x3 weight transformed for F(2x2,3x3): 16 values per (cout, cin).
+        let one = 16 * 64 * 64 * 4;
+        assert_eq!(ks.prepared_bytes, 3 * one, "kept: every distinct value");
+        assert_eq!(
+            ks.prepared_raw_bytes,
+            3 * 64 * 64 * 9 * 4,
+            "raw weights unread"
+        );
+        assert_eq!(
+            ps.prepared_bytes,
+            2 * one,
+            "per run: w0 and w1 while b runs"
+        );
+        assert_eq!(
+            ps.prepared_raw_bytes, 0,
+            "per run: the raw weights are read"
+        );
+        // Without preparing, nothing is held and the direct path runs.
+        let opts = CompileOptions {
+            cpu_prepare: false,
+            ..Default::default()
+        };
+        let p = Program::compile(&Backend::Cpu, g.clone(), opts).unwrap();
+        assert_eq!(p.stats().prepared_bytes, 0);
+    }
+
     /// The pool hands a freed buffer of the same length to a later output, zero-filled
     /// unless the op writes everything, and keeps nothing beyond its room.
     #[test]
@@ -350,7 +546,15 @@ mod tests {
         g.mark_output(f);
         let xv = rng.tensor(&[1, 2, 4, 6, 6], 1.0);
         // Every buffer may be pooled.
-        let r = run_pooled(&g, &HashMap::from([(x, xv.clone())]), &[], &[], None, 1).unwrap();
+        let r = run_pooled(
+            &g,
+            &HashMap::from([(x, xv.clone())]),
+            &Prep::Off,
+            &[],
+            None,
+            1,
+        )
+        .unwrap();
         let wv = match &g.tensors[w.idx()].kind {
             TensorKind::Constant(c) => c.clone(),
             _ => unreachable!(),

@@ -143,6 +143,16 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     fn cpu_prepared(&self, inputs: &[&Tensor], _prepared: &Prepared, outputs: &mut [Tensor]) {
         self.cpu(inputs, outputs)
     }
+    /// CPU only: whether [`Op::cpu_prepared`] reads the values of input `input` (a Winograd
+    /// convolution reads its transformed weights instead of input 1). Default `true`.
+    fn cpu_prepared_reads(&self, _input: usize) -> bool {
+        true
+    }
+    /// CPU only: bytes held by a value this op's [`Op::cpu_prepare`] returned (memory
+    /// accounting: `ProgramStats::prepared_bytes`). Default 0.
+    fn cpu_prepared_bytes(&self, _prepared: &Prepared) -> u64 {
+        0
+    }
     /// Multiply-accumulate count (for benchmarks and the cost report).
     fn macs(&self, _inputs: &[&[usize]], _outputs: &[&[usize]]) -> u64 {
         0
@@ -196,10 +206,12 @@ impl Graph {
         self.push(name, shape, TensorKind::Input, None)
     }
 
-    /// A constant (weights).
-    pub fn constant(&mut self, name: &str, t: Tensor) -> TensorId {
+    /// A constant (weights): a tensor, or one shared with its owner (an `Arc`, e.g. from
+    /// [`crate::weights::Weights::shared`]: the graph then holds no copy of its values).
+    pub fn constant(&mut self, name: &str, t: impl Into<Arc<Tensor>>) -> TensorId {
+        let t = t.into();
         let shape = t.shape.clone();
-        self.push(name, &shape, TensorKind::Constant(Arc::new(t)), None)
+        self.push(name, &shape, TensorKind::Constant(t), None)
     }
 
     /// Add a node; its outputs are named `name` (one output) or `name.i`.

@@ -1,5 +1,6 @@
 //! A compiled graph for one backend, with one interface for both.
 
+use super::cpu::{Groups, Prep};
 use super::gpu::GpuProgram;
 use super::{Graph, TensorId, TensorKind};
 use crate::backend::Backend;
@@ -33,6 +34,14 @@ pub struct CompileOptions {
     /// their fast paths on it ([`super::Op::cpu_prepare`]: the Winograd convolutions); false:
     /// every op runs its reference path (the direct convolutions; before/after measurements).
     pub cpu_prepare: bool,
+    /// CPU only, with `cpu_prepare`: prepare in every run (the default) instead of once at
+    /// compile time, each prepared value made when the first node that uses it runs and
+    /// dropped after the last ([`super::cpu::Prep::PerRun`]). The program then holds no
+    /// transformed weights between runs or outside the layers that use them (296 MiB at
+    /// any input size: 887 -> 590 MiB peak resident set at 480x640, benches/README.md) and
+    /// redoes the transforms in each run (what compiling took, ~0.2-0.5 s, once per
+    /// forward). Results are bit-identical either way.
+    pub cpu_prepare_per_run: bool,
 }
 
 impl Default for CompileOptions {
@@ -45,6 +54,7 @@ impl Default for CompileOptions {
             kernels: Default::default(),
             tuning: None,
             cpu_prepare: true,
+            cpu_prepare_per_run: true,
         }
     }
 }
@@ -59,6 +69,15 @@ pub struct ProgramStats {
     /// Lower bound: largest sum of simultaneously live values.
     pub live_peak_bytes: u64,
     pub constant_bytes: u64,
+    /// CPU: bytes of what the ops prepared ([`super::Op::cpu_prepare`]: transformed weights):
+    /// at compile time, all of it (counted once per shared value); per run
+    /// (`cpu_prepare_per_run`), the most held at once in the last run; 0 on the GPU.
+    pub prepared_bytes: u64,
+    /// CPU, preparing at compile time: bytes of the graph constants that only prepared nodes
+    /// read (the raw weights of the Winograd layers, which a CPU run does not touch); else 0.
+    pub prepared_raw_bytes: u64,
+    /// CPU: the most bytes the executor's buffer pool held during the last run.
+    pub pool_peak_bytes: u64,
     pub dispatches: usize,
     pub pipelines: usize,
     /// GPU: distinct convolution shapes, and how many a tuning cache's entry served.
@@ -69,47 +88,56 @@ pub struct ProgramStats {
 enum Inner {
     Cpu {
         inputs: HashMap<TensorId, Tensor>,
-        /// Per node: what its op prepared at compile time.
-        prepared: Vec<Option<super::Prepared>>,
+        /// What the nodes run with (prepared at compile time, in each run, or nothing).
+        prepared: Prep,
         values: HashMap<TensorId, Tensor>,
         peak: u64,
+        pool_peak: u64,
+        /// Prep::PerRun: the most bytes of prepared values held at once in the last run.
+        prepared_peak: u64,
     },
     Gpu(GpuProgram),
 }
 
-/// Every node's [`super::Op::cpu_prepare`] on its constant inputs. Nodes of the same op on
-/// the same constants and input shapes (the GRU iterations) share one prepared value.
-fn cpu_prepare(graph: &Graph) -> Vec<Option<super::Prepared>> {
-    let mut shared: HashMap<String, Option<super::Prepared>> = HashMap::new();
+/// Bytes of the distinct prepared values (a value shared by several nodes counts once).
+fn prepared_bytes(graph: &Graph, prepared: &[Option<super::Prepared>]) -> u64 {
+    let mut seen = std::collections::HashSet::new();
     graph
         .nodes
         .iter()
-        .map(|n| {
-            let consts: Vec<Option<&Tensor>> = n
-                .inputs
-                .iter()
-                .map(|&i| match &graph.tensors[i.idx()].kind {
-                    TensorKind::Constant(c) => Some(c.as_ref()),
-                    _ => None,
-                })
-                .collect();
-            if consts.iter().all(Option::is_none) {
-                return None;
+        .zip(prepared)
+        .filter_map(|(n, p)| p.as_ref().map(|p| (n, p)))
+        .filter(|(_, p)| seen.insert(Arc::as_ptr(p) as *const () as usize))
+        .map(|(n, p)| n.op.cpu_prepared_bytes(p))
+        .sum()
+}
+
+/// Constants that a CPU run never reads: every node reading them runs prepared and does not
+/// read that input ([`super::Op::cpu_prepared_reads`]). Empty `prepared`: none.
+pub(super) fn unread_constants(graph: &Graph, prepared: &[Option<super::Prepared>]) -> Vec<bool> {
+    let mut unread: Vec<bool> = graph
+        .tensors
+        .iter()
+        .map(|t| !prepared.is_empty() && matches!(t.kind, TensorKind::Constant(_)))
+        .collect();
+    for (ni, n) in graph.nodes.iter().enumerate() {
+        let p = prepared.get(ni).and_then(Option::as_ref);
+        for (k, &i) in n.inputs.iter().enumerate() {
+            if p.is_none() || n.op.cpu_prepared_reads(k) {
+                unread[i.idx()] = false;
             }
-            let shapes: Vec<&[usize]> = n.inputs.iter().map(|&i| graph.shape(i)).collect();
-            let ids: Vec<Option<u32>> = n
-                .inputs
-                .iter()
-                .zip(&consts)
-                .map(|(i, c)| c.map(|_| i.0))
-                .collect();
-            let key = format!("{:?} {ids:?} {shapes:?}", n.op);
-            shared
-                .entry(key)
-                .or_insert_with(|| n.op.cpu_prepare(&consts, &shapes))
-                .clone()
-        })
-        .collect()
+        }
+    }
+    unread
+}
+
+fn prepared_raw_bytes(graph: &Graph, prepared: &[Option<super::Prepared>]) -> u64 {
+    unread_constants(graph, prepared)
+        .iter()
+        .zip(&graph.tensors)
+        .filter(|(u, _)| **u)
+        .map(|(_, t)| t.bytes())
+        .sum()
 }
 
 pub struct Program {
@@ -123,13 +151,15 @@ impl Program {
         let inner = match backend {
             Backend::Cpu => Inner::Cpu {
                 inputs: HashMap::new(),
-                prepared: if opts.cpu_prepare {
-                    cpu_prepare(&graph)
-                } else {
-                    Vec::new()
+                prepared: match (opts.cpu_prepare, opts.cpu_prepare_per_run) {
+                    (false, _) => Prep::Off,
+                    (true, false) => Prep::Kept(Groups::of(&graph).prepare_all(&graph)),
+                    (true, true) => Prep::PerRun(Groups::of(&graph)),
                 },
                 values: HashMap::new(),
                 peak: 0,
+                pool_peak: 0,
+                prepared_peak: 0,
             },
             Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(gpu.clone(), &graph, &opts)?),
         };
@@ -186,6 +216,8 @@ impl Program {
             prepared,
             values,
             peak,
+            pool_peak,
+            prepared_peak,
         } = &mut self.inner
         else {
             bail!("internal: a CPU run of a GPU program");
@@ -193,6 +225,8 @@ impl Program {
         let r = super::cpu::run(&self.graph, inputs, prepared, &self.keep, observe)?;
         *values = r.values;
         *peak = r.peak_bytes;
+        *pool_peak = r.pool_peak_bytes;
+        *prepared_peak = r.prepared_peak_bytes;
         Ok(r.node_seconds)
     }
 
@@ -291,10 +325,26 @@ impl Program {
 
     pub fn stats(&self) -> ProgramStats {
         match &self.inner {
-            Inner::Cpu { peak, .. } => ProgramStats {
+            Inner::Cpu {
+                peak,
+                pool_peak,
+                prepared,
+                prepared_peak,
+                ..
+            } => ProgramStats {
                 activation_bytes: *peak,
                 live_peak_bytes: *peak,
                 constant_bytes: self.graph.constant_bytes(),
+                prepared_bytes: match prepared {
+                    Prep::Kept(p) => prepared_bytes(&self.graph, p),
+                    Prep::PerRun(_) => *prepared_peak,
+                    Prep::Off => 0,
+                },
+                prepared_raw_bytes: match prepared {
+                    Prep::Kept(p) => prepared_raw_bytes(&self.graph, p),
+                    _ => 0,
+                },
+                pool_peak_bytes: *pool_peak,
                 dispatches: self.graph.nodes.len(),
                 pipelines: 0,
                 conv_shapes: 0,
@@ -304,6 +354,9 @@ impl Program {
                 activation_bytes: p.stats.activation_bytes,
                 live_peak_bytes: p.stats.live_peak_bytes,
                 constant_bytes: p.stats.constant_bytes,
+                prepared_bytes: 0,
+                prepared_raw_bytes: 0,
+                pool_peak_bytes: 0,
                 dispatches: p.stats.dispatches,
                 pipelines: p.stats.pipelines,
                 conv_shapes: p.stats.conv_shapes,

@@ -21,6 +21,7 @@ use crate::ops::{
 use crate::weights::Weights;
 use crate::{bail, Tensor};
 use std::fmt::Display;
+use std::sync::Arc;
 
 /// A module path in the state dict, e.g. `stereo_matching_net.f_net_V.layer1.0`.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -172,9 +173,10 @@ impl<'a> Net<'a> {
         }
     }
 
-    /// The tensor `leaf` of module `p` (e.g. `weight`), copied out of the weights.
-    pub fn weight(&self, p: &Path, leaf: &str) -> Result<Tensor> {
-        Ok(self.w.get(&p.key(leaf))?.clone())
+    /// The tensor `leaf` of module `p` (e.g. `weight`), shared with the weights (not a copy:
+    /// a constant made of it holds the loaded values).
+    pub fn weight(&self, p: &Path, leaf: &str) -> Result<Arc<Tensor>> {
+        self.w.shared(&p.key(leaf))
     }
 
     /// Tag the nodes added from now on with the network stage `s` (per-stage timings).
@@ -199,7 +201,7 @@ impl<'a> Net<'a> {
         &self.taps
     }
 
-    pub fn constant(&mut self, name: &str, t: Tensor) -> TensorId {
+    pub fn constant(&mut self, name: &str, t: impl Into<Arc<Tensor>>) -> TensorId {
         self.g.constant(name, t)
     }
 
@@ -209,15 +211,17 @@ impl<'a> Net<'a> {
     pub fn layer(
         &mut self,
         name: &str,
-        w: Tensor,
-        b: Option<Tensor>,
+        w: impl Into<Arc<Tensor>>,
+        b: Option<Arc<Tensor>>,
         c: &Conv,
         transposed: bool,
     ) -> Result<Layer> {
+        let w = w.into();
+        // A folded BatchNorm makes new weights; otherwise they stay shared.
         let (w, b) = match &c.bn {
             Some(bn) => {
-                let (w, b) = self.fold(bn, &w, b.as_ref(), transposed as usize)?;
-                (w, Some(b))
+                let (w, b) = self.fold(bn, &w, b.as_deref(), transposed as usize)?;
+                (Arc::new(w), Some(Arc::new(b)))
             }
             None => (w, b),
         };

@@ -68,25 +68,32 @@ impl UpdateBlock {
         let mut q = Vec::new();
         for k in 1..=2 {
             let (z, r) = (g.pp(format!("convz{k}")), g.pp(format!("convr{k}")));
-            let w = stack(&n.weight(&z, "weight")?, &n.weight(&r, "weight")?);
-            let b = stack(&n.weight(&z, "bias")?, &n.weight(&r, "bias")?);
+            let w = stack(&*n.weight(&z, "weight")?, &*n.weight(&r, "weight")?);
+            let b = stack(&*n.weight(&z, "bias")?, &*n.weight(&r, "bias")?);
             let sigmoid = Conv::new().act(Act::Sigmoid);
-            zr.push(n.layer(&g.key(&format!("convzr{k}")), w, Some(b), &sigmoid, false)?);
+            let name = g.key(&format!("convzr{k}"));
+            zr.push(n.layer(&name, w, Some(b.into()), &sigmoid, false)?);
             q.push(layer(n, &g.pp(format!("convq{k}")), Act::Tanh)?);
         }
         let fh1 = layer(n, &p.pp("flow_head.conv1"), Act::Relu)?;
         let fh2 = layer(n, &p.pp("flow_head.conv2"), Act::None)?;
         let mask0 = layer(n, &p.pp("mask.0"), Act::Relu)?;
         let m2 = p.pp("mask.2");
-        let scale = |t: Tensor| Tensor {
-            shape: t.shape,
+        let scale = |t: &Tensor| Tensor {
+            shape: t.shape.clone(),
             data: t.data.iter().map(|v| 0.25 * v).collect(),
         };
         let (w, b) = (
-            scale(n.weight(&m2, "weight")?),
-            scale(n.weight(&m2, "bias")?),
+            scale(&*n.weight(&m2, "weight")?),
+            scale(&*n.weight(&m2, "bias")?),
         );
-        let mask2 = n.layer(&p.key("mask.2x0.25"), w, Some(b), &Conv::new(), false)?;
+        let mask2 = n.layer(
+            &p.key("mask.2x0.25"),
+            w,
+            Some(b.into()),
+            &Conv::new(),
+            false,
+        )?;
         let [zr0, zr1]: [Layer; 2] = zr.try_into().ok().expect("two GRU passes");
         let [q0, q1]: [Layer; 2] = q.try_into().ok().expect("two GRU passes");
         Ok(UpdateBlock {

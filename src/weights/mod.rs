@@ -32,6 +32,7 @@ use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::io::{Read, Seek};
 use std::path::Path;
+use std::sync::Arc;
 
 /// Which tensors a load keeps in memory.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -44,10 +45,12 @@ pub enum Keep {
     None,
 }
 
-/// Named f32 weights, ready for the model: key -> tensor with the PyTorch shape.
+/// Named f32 weights, ready for the model: key -> tensor with the PyTorch shape. Each tensor
+/// is shared ([`Weights::shared`]): a model built from the weights holds the same values as
+/// its constants wherever it uses a tensor unchanged, not a copy.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Weights {
-    tensors: BTreeMap<String, Tensor>,
+    tensors: BTreeMap<String, Arc<Tensor>>,
     source: String,
 }
 
@@ -70,7 +73,7 @@ impl Weights {
             return Err(report.error());
         }
         Ok(Weights {
-            tensors,
+            tensors: shared(tensors),
             source: path.display().to_string(),
         })
     }
@@ -82,7 +85,7 @@ impl Weights {
             return Err(report.error());
         }
         Ok(Weights {
-            tensors,
+            tensors: shared(tensors),
             source: name.to_string(),
         })
     }
@@ -98,10 +101,13 @@ impl Weights {
     }
 
     fn seeded_filtered(f: impl Fn(&ExpectedKey) -> bool + Sync) -> Weights {
-        let tensors: BTreeMap<String, Tensor> = expected_keys()
+        let tensors: BTreeMap<String, Arc<Tensor>> = expected_keys()
             .par_iter()
             .filter(|k| f(k))
-            .map(|k| (k.key.to_string(), seeded::seeded_tensor(k.key, &k.shape)))
+            .map(|k| {
+                let t = seeded::seeded_tensor(k.key, &k.shape);
+                (k.key.to_string(), Arc::new(t))
+            })
             .collect();
         Weights {
             tensors,
@@ -112,13 +118,22 @@ impl Weights {
     /// Wrap tensors that were built elsewhere (tests, tools); no validation.
     pub fn from_tensors(tensors: BTreeMap<String, Tensor>, source: &str) -> Weights {
         Weights {
-            tensors,
+            tensors: shared(tensors),
             source: source.to_string(),
         }
     }
 
     /// One tensor by key; the error names the key and says why it is absent.
     pub fn get(&self, key: &str) -> Result<&Tensor> {
+        self.shared_ref(key).map(|t| t.as_ref())
+    }
+
+    /// One tensor by key, shared (no copy of its values); the errors of [`Weights::get`].
+    pub fn shared(&self, key: &str) -> Result<Arc<Tensor>> {
+        self.shared_ref(key).cloned()
+    }
+
+    fn shared_ref(&self, key: &str) -> Result<&Arc<Tensor>> {
         if let Some(t) = self.tensors.get(key) {
             return Ok(t);
         }
@@ -140,7 +155,7 @@ impl Weights {
     }
 
     pub fn iter(&self) -> impl Iterator<Item = (&str, &Tensor)> {
-        self.tensors.iter().map(|(k, v)| (k.as_str(), v))
+        self.tensors.iter().map(|(k, v)| (k.as_str(), v.as_ref()))
     }
 
     pub fn len(&self) -> usize {
@@ -161,9 +176,17 @@ impl Weights {
         self.tensors.values().map(|t| t.numel()).sum()
     }
 
+    /// The tensors by key (each one moved out, or copied where it is still shared).
     pub fn into_tensors(self) -> BTreeMap<String, Tensor> {
         self.tensors
+            .into_iter()
+            .map(|(k, t)| (k, Arc::try_unwrap(t).unwrap_or_else(|t| t.as_ref().clone())))
+            .collect()
     }
+}
+
+fn shared(tensors: BTreeMap<String, Tensor>) -> BTreeMap<String, Arc<Tensor>> {
+    tensors.into_iter().map(|(k, t)| (k, Arc::new(t))).collect()
 }
 
 /// Does the caller want this key's data?

@@ -9,6 +9,7 @@ mod common;
 
 mod bilinear_golden;
 mod cli_model;
+mod cpu_memory;
 mod demo;
 mod dsec_layout;
 mod eval;

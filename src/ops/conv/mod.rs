@@ -257,6 +257,17 @@ impl<T: ConvOp> Op for T {
         winograd::conv(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
     }
 
+    /// The Winograd path reads the transformed weights, not the raw ones (input 1).
+    fn cpu_prepared_reads(&self, input: usize) -> bool {
+        input != 1
+    }
+
+    fn cpu_prepared_bytes(&self, prepared: &Prepared) -> u64 {
+        prepared
+            .downcast_ref::<winograd::WinoWeights>()
+            .map_or(0, |ww| ww.u.len() as u64 * 4)
+    }
+
     /// The weight packed for the GPU kernels ([`pack_weights`]).
     fn gpu_constant_layout(
         &self,
