@@ -16,6 +16,7 @@ pub mod lookup;
 pub mod norm;
 pub mod permute;
 pub mod resize;
+pub mod simd;
 pub mod softmax;
 
 pub use attention3d::WindowAttention3d;
@@ -106,6 +107,7 @@ impl Act {
     /// `apply` over a slice, with the activation chosen once outside the loop so that the
     /// piecewise-linear ones compile to branch-free vector code (a sign branch per value
     /// mispredicts on real data: ~10x slower). Same results as `apply`.
+    #[inline]
     pub fn apply_slice(self, y: &mut [f32]) {
         match self {
             Act::None => {}

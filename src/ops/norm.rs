@@ -12,6 +12,7 @@
 //! two-pass per piece, pieces combined with Chan's formula in a finish pass), then one
 //! elementwise apply pass: two reads of x, one write.
 
+use super::simd::{self, Isa};
 use super::{want_rank, Act};
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
@@ -80,33 +81,7 @@ impl Op for InstanceNorm {
     }
 
     fn cpu(&self, inputs: &[&Tensor], outputs: &mut [Tensor]) {
-        let x = inputs[0];
-        let hw = x.shape[2] * x.shape[3];
-        let res = if self.residual {
-            Some(inputs[1].data.as_slice())
-        } else {
-            None
-        };
-        let act = self.act;
-        outputs[0]
-            .data
-            .par_chunks_mut(hw)
-            .enumerate()
-            .for_each(|(p, y)| {
-                let xp = &x.data[p * hw..(p + 1) * hw];
-                let rp = res.map(|r| &r[p * hw..(p + 1) * hw]);
-                let st = plane_stats(xp);
-                // One pass: normalise, + residual, activation; the activation chosen once
-                // outside the loop so the piecewise-linear ones vectorise.
-                match act {
-                    Act::None => apply_plane(y, xp, rp, st, |v| v),
-                    Act::Relu => apply_plane(y, xp, rp, st, |v| v.max(0.0)),
-                    Act::LeakyRelu(a) => {
-                        apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
-                    }
-                    _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
-                }
-            });
+        self.cpu_isa(inputs, outputs, Isa::detected())
     }
 
     fn cpu_writes_all(&self) -> bool {
@@ -166,8 +141,48 @@ impl Op for InstanceNorm {
     }
 }
 
+impl InstanceNorm {
+    /// [`Op::cpu`] with the loops compiled for `isa` ([`simd::with`]: the same bits on every
+    /// path).
+    fn cpu_isa(&self, inputs: &[&Tensor], outputs: &mut [Tensor], isa: Isa) {
+        let x = inputs[0];
+        let hw = x.shape[2] * x.shape[3];
+        let res = if self.residual {
+            Some(inputs[1].data.as_slice())
+        } else {
+            None
+        };
+        let act = self.act;
+        outputs[0]
+            .data
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(p, y)| {
+                simd::with(
+                    isa,
+                    #[inline(always)]
+                    || {
+                        let xp = &x.data[p * hw..(p + 1) * hw];
+                        let rp = res.map(|r| &r[p * hw..(p + 1) * hw]);
+                        let st = plane_stats(xp);
+                        // One pass: normalise, + residual, activation; the activation chosen
+                        // once outside the loop so the piecewise-linear ones vectorise.
+                        match act {
+                            Act::None => apply_plane(y, xp, rp, st, |v| v),
+                            Act::Relu => apply_plane(y, xp, rp, st, |v| v.max(0.0)),
+                            Act::LeakyRelu(a) => {
+                                apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
+                            }
+                            _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
+                        }
+                    },
+                )
+            });
+    }
+}
+
 /// `y = act(f32((x - mean) * rstd) + residual)` over one plane, in one pass.
-#[inline]
+#[inline(always)]
 fn apply_plane(
     y: &mut [f32],
     x: &[f32],
@@ -194,6 +209,7 @@ fn apply_plane(
 /// values (a value near the mean, so `sum d^2 - (sum d)^2 / n` does not cancel: the shifted
 /// form of the textbook one-pass variance). Against the exact two-pass f64 value the
 /// difference is a few f64 ulps (test `one_pass_stats_match_two_pass`).
+#[inline(always)]
 fn plane_stats(x: &[f32]) -> (f64, f64) {
     let n = x.len() as f64;
     let head = &x[..x.len().min(SHIFT_VALUES)];
@@ -486,6 +502,20 @@ mod tests {
                 err <= 2.5e-7 * max_ref,
                 "{shape:?}: {err:e} (max {max_ref})"
             );
+            // every code path: the same bits as the op's own run
+            for isa in Isa::available() {
+                let mut out = vec![Tensor::zeros(&shape)];
+                let ins: Vec<&Tensor> = if res { vec![&x, &r] } else { vec![&x] };
+                op.cpu_isa(&ins, &mut out, isa);
+                assert!(
+                    out[0]
+                        .data
+                        .iter()
+                        .zip(&got.data)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{shape:?} {act:?} {isa:?}: other bits"
+                );
+            }
         }
     }
 

@@ -29,6 +29,7 @@ pub use convt3d::ConvTranspose3d;
 
 pub(crate) use conv3d::geo3;
 
+use super::simd::{self, Isa};
 use super::Act;
 use crate::error::Result;
 use crate::gpu::{grid, Gpu, Params};
@@ -142,19 +143,40 @@ pub(crate) fn epilogue(
     res: Option<&[f32]>,
     act: Act,
 ) {
+    epilogue_isa(y, c, plane, bias, res, act, Isa::detected())
+}
+
+/// [`epilogue`] with its loop compiled for `isa` ([`simd::with`]: the same bits on every path).
+fn epilogue_isa(
+    y: &mut [f32],
+    c: usize,
+    plane: usize,
+    bias: Option<&[f32]>,
+    res: Option<&[f32]>,
+    act: Act,
+    isa: Isa,
+) {
     if (bias.is_none() && res.is_none() && act == Act::None) || plane == 0 {
         return;
     }
     y.par_chunks_mut(plane).enumerate().for_each(|(nc, row)| {
-        let b = bias.map(|b| b[nc % c]).unwrap_or(0.0);
-        let r = res.map(|r| &r[nc * plane..(nc + 1) * plane]);
-        for (j, v) in row.iter_mut().enumerate() {
-            let mut t = *v + b;
-            if let Some(r) = r {
-                t += r[j];
-            }
-            *v = act.apply(t);
-        }
+        simd::with(
+            isa,
+            #[inline(always)]
+            || {
+                let b = bias.map(|b| b[nc % c]).unwrap_or(0.0);
+                match res {
+                    Some(r) => {
+                        let r = &r[nc * plane..(nc + 1) * plane];
+                        for (v, r) in row.iter_mut().zip(r) {
+                            *v = *v + b + r;
+                        }
+                    }
+                    None => row.iter_mut().for_each(|v| *v += b),
+                }
+                act.apply_slice(row);
+            },
+        )
     });
 }
 
@@ -919,6 +941,54 @@ pub(crate) fn dispatch(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The CPU epilogue `act(y + bias + residual)` against f64 at an odd plane (101 values: the
+    /// vector loops and their tails), every activation, on every code path: within one f32
+    /// rounding of each step, and the same bits on every path.
+    #[test]
+    fn epilogue_matches_f64_on_every_path() {
+        let mut rng = crate::ops::Rng::new(12);
+        let (n, c, plane) = (2, 3, 101);
+        let y0 = rng.tensor(&[n * c * plane], 2.0).data;
+        let bias = rng.tensor(&[c], 1.0).data;
+        let res = rng.tensor(&[n * c * plane], 1.0).data;
+        for act in [
+            Act::None,
+            Act::Relu,
+            Act::LeakyRelu(0.1),
+            Act::Mish,
+            Act::Tanh,
+            Act::Sigmoid,
+        ] {
+            for (b, r) in [
+                (None, None),
+                (Some(&bias[..]), None),
+                (Some(&bias[..]), Some(&res[..])),
+            ] {
+                let mut first: Option<Vec<f32>> = None;
+                for isa in Isa::available() {
+                    let mut y = y0.clone();
+                    epilogue_isa(&mut y, c, plane, b, r, act, isa);
+                    for (i, v) in y.iter().enumerate() {
+                        let mut t = y0[i] as f64 + b.map_or(0.0, |b| b[(i / plane) % c] as f64);
+                        t += r.map_or(0.0, |r| r[i] as f64);
+                        let want = act.apply(t as f32) as f64;
+                        assert!(
+                            (*v as f64 - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                            "{act:?} {isa:?} [{i}]: {v} vs {want}"
+                        );
+                    }
+                    match &first {
+                        None => first = Some(y),
+                        Some(f) => assert!(
+                            f.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{act:?} {isa:?}: other bits"
+                        ),
+                    }
+                }
+            }
+        }
+    }
 
     /// The packed layout: every weight lands at `(tap * Cin + ci) * Coutp + co`, the padding
     /// channels are zero, and the transposed layout reads `[Cin, Cout, taps]`.

@@ -39,6 +39,7 @@
 //! thing off: every convolution then runs the direct path, bit for bit as before.
 
 use super::Geo;
+use crate::ops::simd::{self, Isa};
 use crate::ops::Act;
 use rayon::prelude::*;
 
@@ -295,10 +296,11 @@ unsafe impl Sync for SendPtr {}
 pub(crate) fn conv(g: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
     let (ah, aw) = ww.kind.alpha();
     let block = (BLOCK_VALUES / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
-    conv_blocked(g, x, ww, epi, y, block)
+    conv_blocked(g, x, ww, epi, y, block, Isa::detected())
 }
 
-/// [`conv`] with blocks of `block` tiles (tiles run over every image, row by row).
+/// [`conv`] with blocks of `block` tiles (tiles run over every image, row by row), the
+/// transforms and the epilogue compiled for `isa` ([`simd::with`]: the same bits either way).
 pub(crate) fn conv_blocked(
     g: &Geo,
     x: &[f32],
@@ -306,13 +308,14 @@ pub(crate) fn conv_blocked(
     epi: Epi<'_>,
     y: &mut [f32],
     block: usize,
+    isa: Isa,
 ) {
     assert!(ww.kind.fits(g) && ww.cin == g.cin && ww.cout == g.cout);
     match ww.kind {
-        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, x, &ww.u, epi, y, block),
-        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, x, &ww.u, epi, y, block),
-        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, x, &ww.u, epi, y, block),
-        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, x, &ww.u, epi, y, block),
+        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, x, &ww.u, epi, y, block, isa),
+        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, x, &ww.u, epi, y, block, isa),
+        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, x, &ww.u, epi, y, block, isa),
+        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, x, &ww.u, epi, y, block, isa),
     }
 }
 
@@ -323,6 +326,7 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
     epi: Epi<'_>,
     y: &mut [f32],
     block: usize,
+    isa: Isa,
 ) where
     H: AxisT<AH, MH>,
     W: AxisT<AW, MW>,
@@ -349,146 +353,155 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
     (0..rows.div_ceil(brows)).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new(), Vec::new()),
         |(v, m, s): &mut (Vec<f32>, Vec<f32>, Vec<f32>), bi| {
-            let (r0, r1) = (bi * brows, ((bi + 1) * brows).min(rows));
-            let nt = (r1 - r0) * tw;
-            v.resize(a2 * cin * nt, 0.0);
-            m.resize(a2 * cout * nt, 0.0);
-            s.resize((AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
-            // 1. input transform: V[xi, ci, t], one (channel, tile row) at a time
-            for ci in 0..cin {
-                for (rl, r) in (r0..r1).enumerate() {
-                    let (b, ty) = (r / th, r % th);
-                    let plane = &x[(b * cin + ci) * h * w..][..h * w];
-                    // vertical, straight from the input rows: rt[a][pw + x] = sum_i BTh[a][i]
-                    // x[iy0 + i][x], zero outside the input
-                    let rt = &mut s[..AH * wp];
-                    let iy0 = (ty * MH) as isize - ph;
-                    let hi = (pw + w).min(wp);
-                    for a in 0..AH {
-                        let out = &mut rt[a * wp..(a + 1) * wp];
-                        out[..pw.min(wp)].fill(0.0);
-                        out[hi.max(pw)..].fill(0.0);
-                        if hi <= pw {
-                            continue;
-                        }
-                        let out = &mut out[pw..hi];
-                        let mut first = true;
-                        for i in 0..AH {
-                            let c = H::AX.bt[a][i];
-                            let iy = iy0 + i as isize;
-                            if c == 0.0 || iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            let src = &plane[iy as usize * w..][..hi - pw];
-                            if first {
-                                for (o, d) in out.iter_mut().zip(src) {
-                                    *o = c * d;
-                                }
-                                first = false;
-                            } else {
-                                for (o, d) in out.iter_mut().zip(src) {
-                                    *o += c * d;
-                                }
-                            }
-                        }
-                        if first {
-                            out.fill(0.0);
-                        }
-                    }
-                    // horizontal: V[a, b][tx] = sum_j BTw[b][j] rt[a][tx * MW + j]
-                    for a in 0..AH {
-                        let ra = &rt[a * wp..(a + 1) * wp];
-                        let base = (a * AW * cin + ci) * nt + rl * tw;
-                        let mut tx = 0;
-                        while tx + LANES <= tw {
-                            in_h::<AW, MW, LANES, W>(ra, tx, v, base, cin * nt);
-                            tx += LANES;
-                        }
-                        while tx < tw {
-                            in_h::<AW, MW, 1, W>(ra, tx, v, base, cin * nt);
-                            tx += 1;
-                        }
-                    }
-                }
-            }
-            // 2. one GEMM per position: M[xi] = U[xi] x V[xi]
-            for xi in 0..a2 {
-                // SAFETY: m holds a2 * cout * nt values, written at [xi * cout * nt, ..) with
-                // row stride nt; u and v are bounds-checked by gemm_raw.
-                unsafe {
-                    super::gemm_raw(
-                        m.as_mut_ptr().add(xi * cout * nt),
-                        nt,
-                        cout,
-                        nt,
-                        cin,
-                        &u[xi * cout * cin..(xi + 1) * cout * cin],
-                        &v[xi * cin * nt..(xi + 1) * cin * nt],
-                        nt,
-                        gemm::Parallelism::None,
-                    )
-                };
-            }
-            // 3. inverse transform + epilogue, one (channel, tile row) at a time, straight
-            // into y
-            let yp = yp;
-            for co in 0..cout {
-                let bias = epi.bias.map_or(0.0, |b| b[co]);
-                for (rl, r) in (r0..r1).enumerate() {
-                    let (b, ty) = (r / th, r % th);
-                    let (t, orow) = s.split_at_mut(MH * AW * tw);
-                    // vertical: t[p, bb][tx] = sum_a ATh[p][a] M[a, bb][tx]
-                    for p in 0..MH {
-                        for bb in 0..AW {
-                            let out = &mut t[(p * AW + bb) * tw..][..tw];
-                            out.fill(0.0);
+            simd::with(
+                isa,
+                #[inline(always)]
+                || {
+                    let (r0, r1) = (bi * brows, ((bi + 1) * brows).min(rows));
+                    let nt = (r1 - r0) * tw;
+                    v.resize(a2 * cin * nt, 0.0);
+                    m.resize(a2 * cout * nt, 0.0);
+                    s.resize((AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
+                    // 1. input transform: V[xi, ci, t], one (channel, tile row) at a time
+                    for ci in 0..cin {
+                        for (rl, r) in (r0..r1).enumerate() {
+                            let (b, ty) = (r / th, r % th);
+                            let plane = &x[(b * cin + ci) * h * w..][..h * w];
+                            // vertical, straight from the input rows: rt[a][pw + x] = sum_i BTh[a][i]
+                            // x[iy0 + i][x], zero outside the input
+                            let rt = &mut s[..AH * wp];
+                            let iy0 = (ty * MH) as isize - ph;
+                            let hi = (pw + w).min(wp);
                             for a in 0..AH {
-                                let c = H::AX.at[p][a];
-                                if c != 0.0 {
-                                    let src =
-                                        &m[((a * AW + bb) * cout + co) * nt + rl * tw..][..tw];
-                                    for (o, d) in out.iter_mut().zip(src) {
-                                        *o += c * d;
+                                let out = &mut rt[a * wp..(a + 1) * wp];
+                                out[..pw.min(wp)].fill(0.0);
+                                out[hi.max(pw)..].fill(0.0);
+                                if hi <= pw {
+                                    continue;
+                                }
+                                let out = &mut out[pw..hi];
+                                let mut first = true;
+                                for i in 0..AH {
+                                    let c = H::AX.bt[a][i];
+                                    let iy = iy0 + i as isize;
+                                    if c == 0.0 || iy < 0 || iy >= h as isize {
+                                        continue;
+                                    }
+                                    let src = &plane[iy as usize * w..][..hi - pw];
+                                    if first {
+                                        for (o, d) in out.iter_mut().zip(src) {
+                                            *o = c * d;
+                                        }
+                                        first = false;
+                                    } else {
+                                        for (o, d) in out.iter_mut().zip(src) {
+                                            *o += c * d;
+                                        }
+                                    }
+                                }
+                                if first {
+                                    out.fill(0.0);
+                                }
+                            }
+                            // horizontal: V[a, b][tx] = sum_j BTw[b][j] rt[a][tx * MW + j]
+                            for a in 0..AH {
+                                let ra = &rt[a * wp..(a + 1) * wp];
+                                let base = (a * AW * cin + ci) * nt + rl * tw;
+                                let mut tx = 0;
+                                while tx + LANES <= tw {
+                                    in_h::<AW, MW, LANES, W>(ra, tx, v, base, cin * nt);
+                                    tx += LANES;
+                                }
+                                while tx < tw {
+                                    in_h::<AW, MW, 1, W>(ra, tx, v, base, cin * nt);
+                                    tx += 1;
+                                }
+                            }
+                        }
+                    }
+                    // 2. one GEMM per position: M[xi] = U[xi] x V[xi]
+                    for xi in 0..a2 {
+                        // SAFETY: m holds a2 * cout * nt values, written at [xi * cout * nt, ..) with
+                        // row stride nt; u and v are bounds-checked by gemm_raw.
+                        unsafe {
+                            super::gemm_raw(
+                                m.as_mut_ptr().add(xi * cout * nt),
+                                nt,
+                                cout,
+                                nt,
+                                cin,
+                                &u[xi * cout * cin..(xi + 1) * cout * cin],
+                                &v[xi * cin * nt..(xi + 1) * cin * nt],
+                                nt,
+                                gemm::Parallelism::None,
+                            )
+                        };
+                    }
+                    // 3. inverse transform + epilogue, one (channel, tile row) at a time, straight
+                    // into y
+                    let yp = yp;
+                    for co in 0..cout {
+                        let bias = epi.bias.map_or(0.0, |b| b[co]);
+                        for (rl, r) in (r0..r1).enumerate() {
+                            let (b, ty) = (r / th, r % th);
+                            let (t, orow) = s.split_at_mut(MH * AW * tw);
+                            // vertical: t[p, bb][tx] = sum_a ATh[p][a] M[a, bb][tx]
+                            for p in 0..MH {
+                                for bb in 0..AW {
+                                    let out = &mut t[(p * AW + bb) * tw..][..tw];
+                                    out.fill(0.0);
+                                    for a in 0..AH {
+                                        let c = H::AX.at[p][a];
+                                        if c != 0.0 {
+                                            let src = &m
+                                                [((a * AW + bb) * cout + co) * nt + rl * tw..]
+                                                [..tw];
+                                            for (o, d) in out.iter_mut().zip(src) {
+                                                *o += c * d;
+                                            }
+                                        }
                                     }
                                 }
                             }
-                        }
-                    }
-                    // horizontal: orow[p][tx * MW + q] = bias + sum_bb ATw[q][bb] t[p, bb][tx]
-                    let orow = &mut orow[..MH * tw * MW];
-                    for p in 0..MH {
-                        let tp = &t[p * AW * tw..(p + 1) * AW * tw];
-                        let op = &mut orow[p * tw * MW..(p + 1) * tw * MW];
-                        let mut tx = 0;
-                        while tx + LANES <= tw {
-                            out_h::<AW, MW, LANES, W>(tp, tw, tx, bias, op);
-                            tx += LANES;
-                        }
-                        while tx < tw {
-                            out_h::<AW, MW, 1, W>(tp, tw, tx, bias, op);
-                            tx += 1;
-                        }
-                    }
-                    // epilogue into the output rows
-                    for p in 0..MH {
-                        let oy = ty * MH + p;
-                        if oy >= ho {
-                            break;
-                        }
-                        let o = ((b * cout + co) * ho + oy) * wo;
-                        let vals = &mut orow[p * tw * MW..][..wo];
-                        if let Some(res) = epi.res {
-                            for (v, r) in vals.iter_mut().zip(&res[o..o + wo]) {
-                                *v += r;
+                            // horizontal: orow[p][tx * MW + q] = bias + sum_bb ATw[q][bb] t[p, bb][tx]
+                            let orow = &mut orow[..MH * tw * MW];
+                            for p in 0..MH {
+                                let tp = &t[p * AW * tw..(p + 1) * AW * tw];
+                                let op = &mut orow[p * tw * MW..(p + 1) * tw * MW];
+                                let mut tx = 0;
+                                while tx + LANES <= tw {
+                                    out_h::<AW, MW, LANES, W>(tp, tw, tx, bias, op);
+                                    tx += LANES;
+                                }
+                                while tx < tw {
+                                    out_h::<AW, MW, 1, W>(tp, tw, tx, bias, op);
+                                    tx += 1;
+                                }
+                            }
+                            // epilogue into the output rows
+                            for p in 0..MH {
+                                let oy = ty * MH + p;
+                                if oy >= ho {
+                                    break;
+                                }
+                                let o = ((b * cout + co) * ho + oy) * wo;
+                                let vals = &mut orow[p * tw * MW..][..wo];
+                                if let Some(res) = epi.res {
+                                    for (v, r) in vals.iter_mut().zip(&res[o..o + wo]) {
+                                        *v += r;
+                                    }
+                                }
+                                epi.act.apply_slice(vals);
+                                // SAFETY: o + wo <= n * cout * ho * wo (asserted above); tile rows
+                                // are disjoint, so blocks write disjoint output rows.
+                                unsafe {
+                                    std::ptr::copy_nonoverlapping(vals.as_ptr(), yp.0.add(o), wo)
+                                };
                             }
                         }
-                        epi.act.apply_slice(vals);
-                        // SAFETY: o + wo <= n * cout * ho * wo (asserted above); tile rows
-                        // are disjoint, so blocks write disjoint output rows.
-                        unsafe { std::ptr::copy_nonoverlapping(vals.as_ptr(), yp.0.add(o), wo) };
                     }
-                }
-            }
+                },
+            )
         },
     );
 }
@@ -811,14 +824,19 @@ mod exact {
         }
     }
 
-    /// Every transform against the f64 convolution at odd sizes (H 7, W 13, two images, 5 -> 3
-    /// channels), padding 0 and "same", with bias, residual and an activation, in one block
-    /// and in blocks of one tile row (blocks across the image boundary).
+    /// Every transform against the f64 convolution at odd sizes (H 7, W 13 and 37, two images,
+    /// 5 -> 3 channels), padding 0 and "same", with bias, residual and an activation, in one
+    /// block and in blocks of one tile row (blocks across the image boundary), on the baseline
+    /// and the AVX2 path (where the CPU has it): both within the bound, with the same bits.
     #[test]
     fn transforms_match_naive_f64_at_odd_sizes() {
         let mut rng = crate::ops::Rng::new(21);
-        let (n, cin, cout, h, w) = (2, 5, 3, 7, 13);
-        for kind in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H] {
+        let (n, cin, cout, h) = (2, 5, 3, 7);
+        // W 37: full groups of LANES tiles and a tail in every transform
+        for (kind, w) in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H]
+            .into_iter()
+            .flat_map(|k| [(k, 13), (k, 37)])
+        {
             let (kh, kw) = kind.kernel();
             for p in [(0, 0), (kh / 2, kw / 2)] {
                 for (act, epi_on) in [
@@ -841,19 +859,31 @@ mod exact {
                         .unwrap();
                     let ww = transform_weights(kind, &wt.data, cout, cin);
                     for block in [1, 1000] {
-                        let mut y = vec![f32::NAN; want.len()];
-                        let e = Epi {
-                            bias: b,
-                            res: r,
-                            act,
-                        };
-                        conv_blocked(&g, &x.data, &ww, e, &mut y, block);
-                        let e = err(&y, &want);
-                        assert!(
-                            e <= tol(kind),
-                            "{kind:?} pad {p:?} {act:?} block {block}: error {e:.2e} > {:.2e}",
-                            tol(kind)
-                        );
+                        let mut first: Option<Vec<f32>> = None;
+                        for isa in Isa::available() {
+                            let mut y = vec![f32::NAN; want.len()];
+                            let e = Epi {
+                                bias: b,
+                                res: r,
+                                act,
+                            };
+                            conv_blocked(&g, &x.data, &ww, e, &mut y, block, isa);
+                            let e = err(&y, &want);
+                            assert!(
+                                e <= tol(kind),
+                                "{kind:?} W {w} pad {p:?} {act:?} block {block} {isa:?}: \
+                                 error {e:.2e} > {:.2e}",
+                                tol(kind)
+                            );
+                            // the AVX2 path gives the baseline's bits
+                            match &first {
+                                None => first = Some(y),
+                                Some(f) => assert!(
+                                    f.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+                                    "{kind:?} W {w} pad {p:?} {act:?} {isa:?}: other bits"
+                                ),
+                            }
+                        }
                     }
                 }
             }
@@ -978,9 +1008,11 @@ mod exact {
 mod speed {
     use super::*;
 
-    /// Times the direct path and every transform that fits at the network's 2-D shapes, in
-    /// one run, medians of 5 (`cargo test --release --lib winograd::speed -- --ignored
-    /// --nocapture`): where the policy's numbers come from. A measurement, not a test.
+    /// Times the direct path and every transform that fits at the network's 2-D shapes, each
+    /// transform on every code path this CPU has (baseline, AVX2), in one run, medians of 5
+    /// (`cargo test --release --lib winograd::speed -- --ignored --nocapture`; `BICMP_SHAPES=
+    /// 64,32` keeps the shapes whose Cin,Cout start so): where the policy's numbers come from.
+    /// A measurement, not a test.
     #[test]
     #[ignore = "measurement: prints timings"]
     fn print_speed() {
@@ -1009,7 +1041,14 @@ mod speed {
             (512, 512, 30, 40, (3, 3)),
             (16, 16, 480, 640, (3, 3)),
         ];
+        let only = std::env::var("BICMP_SHAPES").ok();
         for &(cin, cout, h, w, k) in shapes {
+            if only
+                .as_ref()
+                .is_some_and(|o| !format!("{cin},{cout},{h}").starts_with(o.as_str()))
+            {
+                continue;
+            }
             let p = (k.0 / 2, k.1 / 2);
             let x = rng.tensor(&[1, cin, h, w], 1.0);
             let wt = rng.tensor(&[cout, cin, k.0, k.1], 0.1);
@@ -1042,8 +1081,14 @@ mod speed {
                     res: None,
                     act: Act::None,
                 };
-                let t = time(&mut || conv(&g, &x.data, &ww, e, &mut y));
-                line += &format!(", {kind:?} {t:.1} ms ({:.2}x)", direct / t);
+                let block = {
+                    let (ah, aw) = kind.alpha();
+                    (BLOCK_VALUES / (ah * aw * (cin + cout))).max(MIN_TILES)
+                };
+                for isa in Isa::available() {
+                    let t = time(&mut || conv_blocked(&g, &x.data, &ww, e, &mut y, block, isa));
+                    line += &format!(", {kind:?} {isa:?} {t:.1} ms ({:.2}x)", direct / t);
+                }
             }
             println!("{line}");
         }
