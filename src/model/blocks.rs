@@ -139,6 +139,15 @@ impl LayerOp {
 }
 
 impl Layer {
+    /// Allow Winograd F(4x4,3x3) for this layer on the CPU backend where it fits
+    /// ([`Conv2d::f4x4`]; other layers are unchanged).
+    pub fn allow_f4x4(mut self) -> Layer {
+        if let LayerOp::Conv2d(c) = &mut self.op {
+            c.f4x4 = true;
+        }
+        self
+    }
+
     /// The layer on `x`, named `{name}{suffix}`, with an optional residual.
     pub fn apply(
         &self,
@@ -236,6 +245,7 @@ impl<'a> Net<'a> {
                 bias,
                 residual: false,
                 act,
+                f4x4: false,
             }),
             (false, 5) if k[0] == k[1] && k[1] == k[2] => LayerOp::Conv3d(Conv3d {
                 stride: c.stride,

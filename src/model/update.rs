@@ -47,11 +47,17 @@ pub struct Step {
     pub mask: Option<TensorId>,
 }
 
-/// The convolution `p` with its bias and activation `act`, as a reusable layer.
+/// The convolution `p` with its bias and activation `act`, as a reusable layer. Every
+/// convolution of an update block allows Winograd F(4x4,3x3) on the CPU backend, taken by its
+/// 3x3 layers of 32+ channels (motion encoder, flow head, mask): their drift measured within
+/// the golden bounds with margin (`src/ops/conv/winograd.rs`, [`crate::ops::Conv2d::f4x4`]).
 fn layer(n: &mut Net, p: &Path, act: Act) -> Result<Layer> {
     let w = n.weight(p, "weight")?;
     let b = n.weight(p, "bias")?;
-    n.layer(p.as_str(), w, Some(b), &Conv::new().act(act), false)
+    Ok(
+        n.layer(p.as_str(), w, Some(b), &Conv::new().act(act), false)?
+            .allow_f4x4(),
+    )
 }
 
 impl UpdateBlock {
@@ -71,7 +77,8 @@ impl UpdateBlock {
             let w = stack(&n.weight(&z, "weight")?, &n.weight(&r, "weight")?);
             let b = stack(&n.weight(&z, "bias")?, &n.weight(&r, "bias")?);
             let sigmoid = Conv::new().act(Act::Sigmoid);
-            zr.push(n.layer(&g.key(&format!("convzr{k}")), w, Some(b), &sigmoid, false)?);
+            let zrk = n.layer(&g.key(&format!("convzr{k}")), w, Some(b), &sigmoid, false)?;
+            zr.push(zrk.allow_f4x4());
             q.push(layer(n, &g.pp(format!("convq{k}")), Act::Tanh)?);
         }
         let fh1 = layer(n, &p.pp("flow_head.conv1"), Act::Relu)?;
@@ -86,7 +93,9 @@ impl UpdateBlock {
             scale(n.weight(&m2, "weight")?),
             scale(n.weight(&m2, "bias")?),
         );
-        let mask2 = n.layer(&p.key("mask.2x0.25"), w, Some(b), &Conv::new(), false)?;
+        let mask2 = n
+            .layer(&p.key("mask.2x0.25"), w, Some(b), &Conv::new(), false)?
+            .allow_f4x4();
         let [zr0, zr1]: [Layer; 2] = zr.try_into().ok().expect("two GRU passes");
         let [q0, q1]: [Layer; 2] = q.try_into().ok().expect("two GRU passes");
         Ok(UpdateBlock {

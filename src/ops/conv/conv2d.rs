@@ -18,6 +18,10 @@ pub struct Conv2d {
     pub bias: bool,
     pub residual: bool,
     pub act: Act,
+    /// The CPU backend may run this layer with Winograd F(4x4,3x3) where it fits (stride-1
+    /// 3x3, 64+ channels) instead of F(2x2,3x3): set by the model on the layers whose measured
+    /// drift allows it ([`super::winograd::choose`]).
+    pub f4x4: bool,
 }
 
 impl Conv2d {
@@ -29,10 +33,16 @@ impl Conv2d {
             bias: false,
             residual: false,
             act: Act::None,
+            f4x4: false,
         }
     }
     pub fn pad2(mut self, ph: usize, pw: usize) -> Conv2d {
         self.pad = (ph, pw);
+        self
+    }
+    /// Allow Winograd F(4x4,3x3) on the CPU backend ([`Conv2d::f4x4`]).
+    pub fn allow_f4x4(mut self) -> Conv2d {
+        self.f4x4 = true;
         self
     }
 }
@@ -45,6 +55,9 @@ impl ConvOp for Conv2d {
     const LAYOUT: WeightLayout = WeightLayout::Conv;
     fn epi(&self) -> Epilogue {
         self.epilogue()
+    }
+    fn f4x4(&self) -> bool {
+        self.f4x4
     }
     fn geo(&self, x: &[usize], w: &[usize]) -> std::result::Result<Geo, String> {
         let (s, p) = (self.stride, self.pad);

@@ -190,6 +190,11 @@ pub(crate) trait ConvOp: Clone + std::fmt::Debug + Send + Sync + 'static {
     /// How the weight is stored ([`WeightLayout::Transposed`]: the ConvTranspose3d).
     const LAYOUT: WeightLayout;
     fn epi(&self) -> Epilogue;
+    /// Whether the CPU backend may take Winograd F(4x4,3x3) for this layer
+    /// ([`Conv2d::f4x4`]).
+    fn f4x4(&self) -> bool {
+        false
+    }
     /// The geometry of input `x` and weight `w`, or what does not fit.
     fn geo(&self, x: &[usize], w: &[usize]) -> std::result::Result<Geo, String>;
 }
@@ -255,7 +260,7 @@ impl<T: ConvOp> Op for T {
         }
         let w = constants.get(1).copied().flatten()?;
         let g = self.geo(shapes[0], shapes[1]).ok()?;
-        let kind = winograd::choose(&g)?;
+        let kind = winograd::choose(&g, self.f4x4())?;
         Some(std::sync::Arc::new(winograd::transform_weights(
             kind, &w.data, g.cout, g.cin,
         )))

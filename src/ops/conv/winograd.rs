@@ -29,11 +29,20 @@
 //!   1.0-2.3x faster than direct at the network's shapes, its error no larger than direct's;
 //!   narrower ones keep the direct path (32 -> 32 at 480x640: 0.97x, 16 -> 16: 0.77x, bound
 //!   by the transforms, not the multiplies);
-//! - `F(4x4,3x3)` is implemented and tested but not picked: 1.2-1.4x faster again, but its
-//!   drift does not fit the golden bounds with margin (see [`choose`]);
+//! - `F(4x4,3x3)` (1.2-1.4x faster again) only on the layers that allow it
+//!   (`Conv2d::f4x4`, set by the model on the update blocks' convolutions): there its drift
+//!   is that of F(2x2) (case 2: the iterations' worst tensor 3.76e-6 either way, the
+//!   predictions 1.24e-6 against 1.27e-6); on every 3x3 layer it does not fit (see
+//!   [`choose`]);
 //! - 1x5 / 5x1 layers with Cin and Cout >= [`MIN_CHANNELS`] (32) take the 1-D `F(4,5)`
 //!   (1.5-3x faster, golden drift no larger than direct's);
 //! - everything else (strided, 7x7, 1x1, 3-D) keeps the direct path.
+//!
+//! The transforms and the epilogue run compiled for AVX2 + FMA where the CPU has both
+//! ([`simd::with`], chosen at run time; the same bits as the baseline x86-64 code). Measured
+//! with it, the narrow full-resolution layers still do not pay (`benches/README.md`): their
+//! transforms are bound by memory traffic (the 4x / 2.25x larger transformed tiles written
+//! and read again), not by the vector width.
 //!
 //! `CompileOptions::cpu_prepare = false` (`--cpu-conv direct` on the CLI) turns the whole
 //! thing off: every convolution then runs the direct path, bit for bit as before.
@@ -48,10 +57,23 @@ use rayon::prelude::*;
 pub(crate) const BLOCK_VALUES: usize = 1 << 20;
 /// Fewest tiles per block (the GEMMs' N).
 const MIN_TILES: usize = 32;
+/// Most tiles per block: narrow layers (where [`BLOCK_VALUES`] would give more) keep their
+/// blocks' `V` and `M` near the core's L2 (32 -> 32 channels at 480x640, F(2x2): 1024 tiles,
+/// 0.5-0.9x direct; 256 tiles, 1.2-1.3x; measured in `speed::print_speed`).
+pub(crate) const MAX_TILES: usize = 256;
+
+/// Tiles per block of `kind` for `cin -> cout` channels: about [`BLOCK_VALUES`] values of `V`
+/// and `M`, within [`MIN_TILES`] ..= `max_tiles`.
+fn block_tiles(kind: Kind, cin: usize, cout: usize, max_tiles: usize) -> usize {
+    let (ah, aw) = kind.alpha();
+    (BLOCK_VALUES / (ah * aw * (cin + cout)))
+        .min(max_tiles)
+        .max(MIN_TILES)
+}
 /// 1x5 / 5x1 layers narrower than this (in Cin or Cout) keep the direct path.
 pub(crate) const MIN_CHANNELS: usize = 32;
 /// 3x3 layers narrower than this (in Cin or Cout) keep the direct path.
-pub(crate) const MIN_CHANNELS_3X3: usize = 64;
+pub(crate) const MIN_CHANNELS_3X3: usize = 32;
 
 /// One axis of a transform `F(M, r)`, `A = M + r - 1` points: `A - 1` finite ones and
 /// infinity. `bt` (input), `at` (output) in f32, `g` (weights, `r <= 8` taps) in f64.
@@ -177,8 +199,7 @@ impl AxisT<8, 4> for F45 {
 pub(crate) enum Kind {
     /// F(2x2, 3x3).
     F2x2,
-    /// F(4x4, 3x3): measured and tested, not picked by the policy ([`choose`]).
-    #[allow(dead_code)]
+    /// F(4x4, 3x3): on the layers that allow it ([`choose`]).
     F4x4,
     /// F(4, 5) along W (1x5 kernels).
     F4W,
@@ -214,14 +235,17 @@ impl Kind {
 /// The measured policy (module docs): the transform for the convolution `g`, or `None` for the
 /// direct path.
 ///
-/// F(4x4,3x3) is never picked: it is 1.2-1.3x faster than F(2x2,3x3) at the network's 3x3
-/// shapes, but its error does not fit (case 2 intermediates rel_l2 up to 1.6e-5 with every 3x3
-/// layer on it, 1.2e-5 with only the Cin >= 256 ones, against the bound 2e-5 and 7.5e-6 on the
-/// direct path; the feature encoders' outputs `stage.*.image8` / `event8` lead).
-pub(crate) fn choose(g: &Geo) -> Option<Kind> {
+/// F(4x4,3x3) is picked only where the layer allows it (`f4x4`: the update blocks' layers). It
+/// is 1.2-1.3x faster than F(2x2,3x3) at the network's 3x3 shapes, but on every 3x3 layer its
+/// error does not fit (case 2 intermediates rel_l2 up to 1.6e-5 with every 3x3 layer on it,
+/// 1.2e-5 with only the Cin >= 256 ones, against the bound 2e-5 and 7.5e-6 on the direct path;
+/// the feature encoders' outputs `stage.*.image8` / `event8` lead); on the update blocks'
+/// layers alone the case-2 drift is unchanged from F(2x2)'s (module docs).
+pub(crate) fn choose(g: &Geo, f4x4: bool) -> Option<Kind> {
     let narrow = g.cin.min(g.cout);
     if Kind::F2x2.fits(g) {
-        (narrow >= MIN_CHANNELS_3X3).then_some(Kind::F2x2)
+        let kind = if f4x4 { Kind::F4x4 } else { Kind::F2x2 };
+        (narrow >= MIN_CHANNELS_3X3).then_some(kind)
     } else if narrow >= MIN_CHANNELS {
         [Kind::F4W, Kind::F4H].into_iter().find(|k| k.fits(g))
     } else {
@@ -294,8 +318,7 @@ unsafe impl Sync for SendPtr {}
 /// `y = act(conv(x, w) + bias + residual)` for every image of `g` with the transformed
 /// weights `ww` (`ww.kind.fits(g)`, its channels those of `g`).
 pub(crate) fn conv(g: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
-    let (ah, aw) = ww.kind.alpha();
-    let block = (BLOCK_VALUES / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
+    let block = block_tiles(ww.kind, g.cin, g.cout, MAX_TILES);
     conv_blocked(g, x, ww, epi, y, block, Isa::detected())
 }
 
@@ -890,9 +913,10 @@ mod exact {
         }
     }
 
-    /// The policy: stride-1 3x3 layers of 64+ channels take F(2x2), 1x5 / 5x1 layers of 32+
-    /// channels the 1-D F(4,5); strided, 7x7, 1x1 and narrower layers keep the direct path
-    /// (no prepared data), and so do weights that are not graph constants.
+    /// The policy: stride-1 3x3 layers of 32+ channels take F(2x2), or F(4x4) where the layer
+    /// allows it (`Conv2d::allow_f4x4`), 1x5 / 5x1 layers of 32+ channels the 1-D F(4,5);
+    /// strided, 7x7, 1x1 and narrower layers keep the direct path (no prepared data), allowed
+    /// F(4x4) or not, and so do weights that are not graph constants.
     #[test]
     fn policy_takes_only_what_it_fits() {
         let prep = |op: &Conv2d, x: &[usize], w: &[usize]| {
@@ -911,9 +935,13 @@ mod exact {
         );
         assert_eq!(
             prep(&Conv2d::new(1, 1), &[1, 32, 9, 11], &[64, 32, 3, 3]),
+            Some(Kind::F2x2)
+        );
+        assert_eq!(
+            prep(&Conv2d::new(1, 1), &[1, 16, 9, 11], &[64, 16, 3, 3]),
             None
         );
-        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[32, 64, 3, 3]), None);
+        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[16, 64, 3, 3]), None);
         let x32 = [1, 32, 9, 11];
         assert_eq!(
             prep(&Conv2d::new(1, 0).pad2(0, 2), &x32, &[32, 32, 1, 5]),
@@ -931,6 +959,23 @@ mod exact {
             ),
             None
         );
+        let f4 = Conv2d::new(1, 1).allow_f4x4();
+        assert_eq!(prep(&f4, &x, &[64, 64, 3, 3]), Some(Kind::F4x4));
+        assert_eq!(prep(&f4, &x, &[127, 64, 3, 3]), Some(Kind::F4x4));
+        assert_eq!(prep(&f4, &x, &[32, 64, 3, 3]), Some(Kind::F4x4));
+        assert_eq!(prep(&f4, &x, &[16, 64, 3, 3]), None);
+        assert_eq!(
+            prep(&Conv2d::new(2, 1).allow_f4x4(), &x, &[64, 64, 3, 3]),
+            None
+        );
+        assert_eq!(
+            prep(
+                &Conv2d::new(1, 0).pad2(0, 2).allow_f4x4(),
+                &x32,
+                &[32, 32, 1, 5]
+            ),
+            Some(Kind::F4W)
+        );
         assert_eq!(prep(&Conv2d::new(2, 1), &x, &[64, 64, 3, 3]), None);
         assert_eq!(prep(&Conv2d::new(1, 3), &x, &[64, 64, 7, 7]), None);
         assert_eq!(prep(&Conv2d::new(1, 0), &x, &[64, 64, 1, 1]), None);
@@ -942,6 +987,42 @@ mod exact {
         assert!(Conv2d::new(1, 1)
             .cpu_prepare(&[None, None], &[&x, &w])
             .is_none());
+    }
+
+    /// In the network, exactly the update blocks' convolutions allow F(4x4) (the layers whose
+    /// measured drift fits, module docs), and at least their five 3x3 layers of 32+ channels
+    /// per block take it; every other convolution keeps the F(2x2) / F(4,5) / direct policy.
+    #[test]
+    fn only_the_update_blocks_take_f4x4() {
+        let m = crate::model::Model::build(
+            &crate::weights::Weights::seeded(),
+            80,
+            144,
+            &Default::default(),
+        )
+        .unwrap();
+        let g = &m.graph;
+        let (mut allowed, mut taken) = (0, 0);
+        for node in g.nodes.iter().filter(|n| n.op.kind() == "conv2d") {
+            let f4 = format!("{:?}", node.op).contains("f4x4: true");
+            assert_eq!(
+                f4,
+                node.name.contains(".update_block_stair"),
+                "{}",
+                node.name
+            );
+            let shape = |i: usize| g.tensors[node.inputs[i].idx()].shape.clone();
+            let geo = super::super::conv_geo(&shape(0), &shape(1), 4, [1; 3], [0, 1, 1]);
+            if f4 {
+                allowed += 1;
+                let kind = geo.ok().and_then(|g| choose(&g, true));
+                taken += (kind == Some(Kind::F4x4)) as usize;
+            }
+        }
+        assert!(
+            allowed > 0 && taken >= 2 * 5,
+            "{allowed} allowed, {taken} take F(4x4)"
+        );
     }
 
     /// A compiled CPU program runs the prepared (transformed) weights: bit for bit the op's
@@ -1011,8 +1092,8 @@ mod speed {
     /// Times the direct path and every transform that fits at the network's 2-D shapes, each
     /// transform on every code path this CPU has (baseline, AVX2), in one run, medians of 5
     /// (`cargo test --release --lib winograd::speed -- --ignored --nocapture`; `BICMP_SHAPES=
-    /// 64,32` keeps the shapes whose Cin,Cout start so): where the policy's numbers come from.
-    /// A measurement, not a test.
+    /// 64,32` keeps the shapes whose Cin,Cout start so, `BICMP_MAX_TILES=N` another cap on the
+    /// tiles per block): where the policy's numbers come from. A measurement, not a test.
     #[test]
     #[ignore = "measurement: prints timings"]
     fn print_speed() {
@@ -1081,10 +1162,12 @@ mod speed {
                     res: None,
                     act: Act::None,
                 };
-                let block = {
-                    let (ah, aw) = kind.alpha();
-                    (BLOCK_VALUES / (ah * aw * (cin + cout))).max(MIN_TILES)
-                };
+                // BICMP_MAX_TILES: another cap on the tiles per block
+                let max_tiles = std::env::var("BICMP_MAX_TILES")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(MAX_TILES);
+                let block = block_tiles(kind, cin, cout, max_tiles);
                 for isa in Isa::available() {
                     let t = time(&mut || conv_blocked(&g, &x.data, &ww, e, &mut y, block, isa));
                     line += &format!(", {kind:?} {isa:?} {t:.1} ms ({:.2}x)", direct / t);
