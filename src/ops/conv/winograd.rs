@@ -29,16 +29,26 @@
 //!   1.0-2.3x faster than direct at the network's shapes, its error no larger than direct's;
 //!   narrower ones keep the direct path (32 -> 32 at 480x640: 0.97x, 16 -> 16: 0.77x, bound
 //!   by the transforms, not the multiplies);
-//! - `F(4x4,3x3)` is implemented and tested but not picked: 1.2-1.4x faster again, but its
-//!   drift does not fit the golden bounds with margin (see [`choose`]);
+//! - `F(4x4,3x3)` (1.2-1.4x faster again) only on the layers that allow it
+//!   (`Conv2d::f4x4`, set by the model on the update blocks' convolutions): there its drift
+//!   is that of F(2x2) (case 2: the iterations' worst tensor 3.76e-6 either way, the
+//!   predictions 1.24e-6 against 1.27e-6); on every 3x3 layer it does not fit (see
+//!   [`choose`]);
 //! - 1x5 / 5x1 layers with Cin and Cout >= [`MIN_CHANNELS`] (32) take the 1-D `F(4,5)`
 //!   (1.5-3x faster, golden drift no larger than direct's);
 //! - everything else (strided, 7x7, 1x1, 3-D) keeps the direct path.
+//!
+//! The transforms and the epilogue run compiled for AVX2 + FMA where the CPU has both
+//! ([`simd::with`], chosen at run time; the same bits as the baseline x86-64 code). Measured
+//! with it, the narrow full-resolution layers still do not pay (`benches/README.md`): their
+//! transforms are bound by memory traffic (the 4x / 2.25x larger transformed tiles written
+//! and read again), not by the vector width.
 //!
 //! `CompileOptions::cpu_prepare = false` (`--cpu-conv direct` on the CLI) turns the whole
 //! thing off: every convolution then runs the direct path, bit for bit as before.
 
 use super::Geo;
+use crate::ops::simd::{self, Isa};
 use crate::ops::Act;
 use rayon::prelude::*;
 
@@ -47,10 +57,23 @@ use rayon::prelude::*;
 pub(crate) const BLOCK_VALUES: usize = 1 << 20;
 /// Fewest tiles per block (the GEMMs' N).
 const MIN_TILES: usize = 32;
+/// Most tiles per block: narrow layers (where [`BLOCK_VALUES`] would give more) keep their
+/// blocks' `V` and `M` near the core's L2 (32 -> 32 channels at 480x640, F(2x2): 1024 tiles,
+/// 0.5-0.9x direct; 256 tiles, 1.2-1.3x; measured in `speed::print_speed`).
+pub(crate) const MAX_TILES: usize = 256;
+
+/// Tiles per block of `kind` for `cin -> cout` channels: about [`BLOCK_VALUES`] values of `V`
+/// and `M`, within [`MIN_TILES`] ..= `max_tiles`.
+fn block_tiles(kind: Kind, cin: usize, cout: usize, max_tiles: usize) -> usize {
+    let (ah, aw) = kind.alpha();
+    (BLOCK_VALUES / (ah * aw * (cin + cout)))
+        .min(max_tiles)
+        .max(MIN_TILES)
+}
 /// 1x5 / 5x1 layers narrower than this (in Cin or Cout) keep the direct path.
 pub(crate) const MIN_CHANNELS: usize = 32;
 /// 3x3 layers narrower than this (in Cin or Cout) keep the direct path.
-pub(crate) const MIN_CHANNELS_3X3: usize = 64;
+pub(crate) const MIN_CHANNELS_3X3: usize = 32;
 
 /// One axis of a transform `F(M, r)`, `A = M + r - 1` points: `A - 1` finite ones and
 /// infinity. `bt` (input), `at` (output) in f32, `g` (weights, `r <= 8` taps) in f64.
@@ -176,8 +199,7 @@ impl AxisT<8, 4> for F45 {
 pub(crate) enum Kind {
     /// F(2x2, 3x3).
     F2x2,
-    /// F(4x4, 3x3): measured and tested, not picked by the policy ([`choose`]).
-    #[allow(dead_code)]
+    /// F(4x4, 3x3): on the layers that allow it ([`choose`]).
     F4x4,
     /// F(4, 5) along W (1x5 kernels).
     F4W,
@@ -213,14 +235,17 @@ impl Kind {
 /// The measured policy (module docs): the transform for the convolution `g`, or `None` for the
 /// direct path.
 ///
-/// F(4x4,3x3) is never picked: it is 1.2-1.3x faster than F(2x2,3x3) at the network's 3x3
-/// shapes, but its error does not fit (case 2 intermediates rel_l2 up to 1.6e-5 with every 3x3
-/// layer on it, 1.2e-5 with only the Cin >= 256 ones, against the bound 2e-5 and 7.5e-6 on the
-/// direct path; the feature encoders' outputs `stage.*.image8` / `event8` lead).
-pub(crate) fn choose(g: &Geo) -> Option<Kind> {
+/// F(4x4,3x3) is picked only where the layer allows it (`f4x4`: the update blocks' layers). It
+/// is 1.2-1.3x faster than F(2x2,3x3) at the network's 3x3 shapes, but on every 3x3 layer its
+/// error does not fit (case 2 intermediates rel_l2 up to 1.6e-5 with every 3x3 layer on it,
+/// 1.2e-5 with only the Cin >= 256 ones, against the bound 2e-5 and 7.5e-6 on the direct path;
+/// the feature encoders' outputs `stage.*.image8` / `event8` lead); on the update blocks'
+/// layers alone the case-2 drift is unchanged from F(2x2)'s (module docs).
+pub(crate) fn choose(g: &Geo, f4x4: bool) -> Option<Kind> {
     let narrow = g.cin.min(g.cout);
     if Kind::F2x2.fits(g) {
-        (narrow >= MIN_CHANNELS_3X3).then_some(Kind::F2x2)
+        let kind = if f4x4 { Kind::F4x4 } else { Kind::F2x2 };
+        (narrow >= MIN_CHANNELS_3X3).then_some(kind)
     } else if narrow >= MIN_CHANNELS {
         [Kind::F4W, Kind::F4H].into_iter().find(|k| k.fits(g))
     } else {
@@ -293,12 +318,12 @@ unsafe impl Sync for SendPtr {}
 /// `y = act(conv(x, w) + bias + residual)` for every image of `g` with the transformed
 /// weights `ww` (`ww.kind.fits(g)`, its channels those of `g`).
 pub(crate) fn conv(g: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
-    let (ah, aw) = ww.kind.alpha();
-    let block = (BLOCK_VALUES / (ah * aw * (g.cin + g.cout))).max(MIN_TILES);
-    conv_blocked(g, x, ww, epi, y, block)
+    let block = block_tiles(ww.kind, g.cin, g.cout, MAX_TILES);
+    conv_blocked(g, x, ww, epi, y, block, Isa::detected())
 }
 
-/// [`conv`] with blocks of `block` tiles (tiles run over every image, row by row).
+/// [`conv`] with blocks of `block` tiles (tiles run over every image, row by row), the
+/// transforms and the epilogue compiled for `isa` ([`simd::with`]: the same bits either way).
 pub(crate) fn conv_blocked(
     g: &Geo,
     x: &[f32],
@@ -306,13 +331,14 @@ pub(crate) fn conv_blocked(
     epi: Epi<'_>,
     y: &mut [f32],
     block: usize,
+    isa: Isa,
 ) {
     assert!(ww.kind.fits(g) && ww.cin == g.cin && ww.cout == g.cout);
     match ww.kind {
-        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, x, &ww.u, epi, y, block),
-        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, x, &ww.u, epi, y, block),
-        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, x, &ww.u, epi, y, block),
-        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, x, &ww.u, epi, y, block),
+        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, x, &ww.u, epi, y, block, isa),
+        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, x, &ww.u, epi, y, block, isa),
+        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, x, &ww.u, epi, y, block, isa),
+        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, x, &ww.u, epi, y, block, isa),
     }
 }
 
@@ -323,6 +349,7 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
     epi: Epi<'_>,
     y: &mut [f32],
     block: usize,
+    isa: Isa,
 ) where
     H: AxisT<AH, MH>,
     W: AxisT<AW, MW>,
@@ -349,146 +376,155 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
     (0..rows.div_ceil(brows)).into_par_iter().for_each_init(
         || (Vec::new(), Vec::new(), Vec::new()),
         |(v, m, s): &mut (Vec<f32>, Vec<f32>, Vec<f32>), bi| {
-            let (r0, r1) = (bi * brows, ((bi + 1) * brows).min(rows));
-            let nt = (r1 - r0) * tw;
-            v.resize(a2 * cin * nt, 0.0);
-            m.resize(a2 * cout * nt, 0.0);
-            s.resize((AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
-            // 1. input transform: V[xi, ci, t], one (channel, tile row) at a time
-            for ci in 0..cin {
-                for (rl, r) in (r0..r1).enumerate() {
-                    let (b, ty) = (r / th, r % th);
-                    let plane = &x[(b * cin + ci) * h * w..][..h * w];
-                    // vertical, straight from the input rows: rt[a][pw + x] = sum_i BTh[a][i]
-                    // x[iy0 + i][x], zero outside the input
-                    let rt = &mut s[..AH * wp];
-                    let iy0 = (ty * MH) as isize - ph;
-                    let hi = (pw + w).min(wp);
-                    for a in 0..AH {
-                        let out = &mut rt[a * wp..(a + 1) * wp];
-                        out[..pw.min(wp)].fill(0.0);
-                        out[hi.max(pw)..].fill(0.0);
-                        if hi <= pw {
-                            continue;
-                        }
-                        let out = &mut out[pw..hi];
-                        let mut first = true;
-                        for i in 0..AH {
-                            let c = H::AX.bt[a][i];
-                            let iy = iy0 + i as isize;
-                            if c == 0.0 || iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            let src = &plane[iy as usize * w..][..hi - pw];
-                            if first {
-                                for (o, d) in out.iter_mut().zip(src) {
-                                    *o = c * d;
-                                }
-                                first = false;
-                            } else {
-                                for (o, d) in out.iter_mut().zip(src) {
-                                    *o += c * d;
-                                }
-                            }
-                        }
-                        if first {
-                            out.fill(0.0);
-                        }
-                    }
-                    // horizontal: V[a, b][tx] = sum_j BTw[b][j] rt[a][tx * MW + j]
-                    for a in 0..AH {
-                        let ra = &rt[a * wp..(a + 1) * wp];
-                        let base = (a * AW * cin + ci) * nt + rl * tw;
-                        let mut tx = 0;
-                        while tx + LANES <= tw {
-                            in_h::<AW, MW, LANES, W>(ra, tx, v, base, cin * nt);
-                            tx += LANES;
-                        }
-                        while tx < tw {
-                            in_h::<AW, MW, 1, W>(ra, tx, v, base, cin * nt);
-                            tx += 1;
-                        }
-                    }
-                }
-            }
-            // 2. one GEMM per position: M[xi] = U[xi] x V[xi]
-            for xi in 0..a2 {
-                // SAFETY: m holds a2 * cout * nt values, written at [xi * cout * nt, ..) with
-                // row stride nt; u and v are bounds-checked by gemm_raw.
-                unsafe {
-                    super::gemm_raw(
-                        m.as_mut_ptr().add(xi * cout * nt),
-                        nt,
-                        cout,
-                        nt,
-                        cin,
-                        &u[xi * cout * cin..(xi + 1) * cout * cin],
-                        &v[xi * cin * nt..(xi + 1) * cin * nt],
-                        nt,
-                        gemm::Parallelism::None,
-                    )
-                };
-            }
-            // 3. inverse transform + epilogue, one (channel, tile row) at a time, straight
-            // into y
-            let yp = yp;
-            for co in 0..cout {
-                let bias = epi.bias.map_or(0.0, |b| b[co]);
-                for (rl, r) in (r0..r1).enumerate() {
-                    let (b, ty) = (r / th, r % th);
-                    let (t, orow) = s.split_at_mut(MH * AW * tw);
-                    // vertical: t[p, bb][tx] = sum_a ATh[p][a] M[a, bb][tx]
-                    for p in 0..MH {
-                        for bb in 0..AW {
-                            let out = &mut t[(p * AW + bb) * tw..][..tw];
-                            out.fill(0.0);
+            simd::with(
+                isa,
+                #[inline(always)]
+                || {
+                    let (r0, r1) = (bi * brows, ((bi + 1) * brows).min(rows));
+                    let nt = (r1 - r0) * tw;
+                    v.resize(a2 * cin * nt, 0.0);
+                    m.resize(a2 * cout * nt, 0.0);
+                    s.resize((AH * wp).max(MH * AW * tw + MH * tw * MW), 0.0);
+                    // 1. input transform: V[xi, ci, t], one (channel, tile row) at a time
+                    for ci in 0..cin {
+                        for (rl, r) in (r0..r1).enumerate() {
+                            let (b, ty) = (r / th, r % th);
+                            let plane = &x[(b * cin + ci) * h * w..][..h * w];
+                            // vertical, straight from the input rows: rt[a][pw + x] = sum_i BTh[a][i]
+                            // x[iy0 + i][x], zero outside the input
+                            let rt = &mut s[..AH * wp];
+                            let iy0 = (ty * MH) as isize - ph;
+                            let hi = (pw + w).min(wp);
                             for a in 0..AH {
-                                let c = H::AX.at[p][a];
-                                if c != 0.0 {
-                                    let src =
-                                        &m[((a * AW + bb) * cout + co) * nt + rl * tw..][..tw];
-                                    for (o, d) in out.iter_mut().zip(src) {
-                                        *o += c * d;
+                                let out = &mut rt[a * wp..(a + 1) * wp];
+                                out[..pw.min(wp)].fill(0.0);
+                                out[hi.max(pw)..].fill(0.0);
+                                if hi <= pw {
+                                    continue;
+                                }
+                                let out = &mut out[pw..hi];
+                                let mut first = true;
+                                for i in 0..AH {
+                                    let c = H::AX.bt[a][i];
+                                    let iy = iy0 + i as isize;
+                                    if c == 0.0 || iy < 0 || iy >= h as isize {
+                                        continue;
+                                    }
+                                    let src = &plane[iy as usize * w..][..hi - pw];
+                                    if first {
+                                        for (o, d) in out.iter_mut().zip(src) {
+                                            *o = c * d;
+                                        }
+                                        first = false;
+                                    } else {
+                                        for (o, d) in out.iter_mut().zip(src) {
+                                            *o += c * d;
+                                        }
+                                    }
+                                }
+                                if first {
+                                    out.fill(0.0);
+                                }
+                            }
+                            // horizontal: V[a, b][tx] = sum_j BTw[b][j] rt[a][tx * MW + j]
+                            for a in 0..AH {
+                                let ra = &rt[a * wp..(a + 1) * wp];
+                                let base = (a * AW * cin + ci) * nt + rl * tw;
+                                let mut tx = 0;
+                                while tx + LANES <= tw {
+                                    in_h::<AW, MW, LANES, W>(ra, tx, v, base, cin * nt);
+                                    tx += LANES;
+                                }
+                                while tx < tw {
+                                    in_h::<AW, MW, 1, W>(ra, tx, v, base, cin * nt);
+                                    tx += 1;
+                                }
+                            }
+                        }
+                    }
+                    // 2. one GEMM per position: M[xi] = U[xi] x V[xi]
+                    for xi in 0..a2 {
+                        // SAFETY: m holds a2 * cout * nt values, written at [xi * cout * nt, ..) with
+                        // row stride nt; u and v are bounds-checked by gemm_raw.
+                        unsafe {
+                            super::gemm_raw(
+                                m.as_mut_ptr().add(xi * cout * nt),
+                                nt,
+                                cout,
+                                nt,
+                                cin,
+                                &u[xi * cout * cin..(xi + 1) * cout * cin],
+                                &v[xi * cin * nt..(xi + 1) * cin * nt],
+                                nt,
+                                gemm::Parallelism::None,
+                            )
+                        };
+                    }
+                    // 3. inverse transform + epilogue, one (channel, tile row) at a time, straight
+                    // into y
+                    let yp = yp;
+                    for co in 0..cout {
+                        let bias = epi.bias.map_or(0.0, |b| b[co]);
+                        for (rl, r) in (r0..r1).enumerate() {
+                            let (b, ty) = (r / th, r % th);
+                            let (t, orow) = s.split_at_mut(MH * AW * tw);
+                            // vertical: t[p, bb][tx] = sum_a ATh[p][a] M[a, bb][tx]
+                            for p in 0..MH {
+                                for bb in 0..AW {
+                                    let out = &mut t[(p * AW + bb) * tw..][..tw];
+                                    out.fill(0.0);
+                                    for a in 0..AH {
+                                        let c = H::AX.at[p][a];
+                                        if c != 0.0 {
+                                            let src = &m
+                                                [((a * AW + bb) * cout + co) * nt + rl * tw..]
+                                                [..tw];
+                                            for (o, d) in out.iter_mut().zip(src) {
+                                                *o += c * d;
+                                            }
+                                        }
                                     }
                                 }
                             }
-                        }
-                    }
-                    // horizontal: orow[p][tx * MW + q] = bias + sum_bb ATw[q][bb] t[p, bb][tx]
-                    let orow = &mut orow[..MH * tw * MW];
-                    for p in 0..MH {
-                        let tp = &t[p * AW * tw..(p + 1) * AW * tw];
-                        let op = &mut orow[p * tw * MW..(p + 1) * tw * MW];
-                        let mut tx = 0;
-                        while tx + LANES <= tw {
-                            out_h::<AW, MW, LANES, W>(tp, tw, tx, bias, op);
-                            tx += LANES;
-                        }
-                        while tx < tw {
-                            out_h::<AW, MW, 1, W>(tp, tw, tx, bias, op);
-                            tx += 1;
-                        }
-                    }
-                    // epilogue into the output rows
-                    for p in 0..MH {
-                        let oy = ty * MH + p;
-                        if oy >= ho {
-                            break;
-                        }
-                        let o = ((b * cout + co) * ho + oy) * wo;
-                        let vals = &mut orow[p * tw * MW..][..wo];
-                        if let Some(res) = epi.res {
-                            for (v, r) in vals.iter_mut().zip(&res[o..o + wo]) {
-                                *v += r;
+                            // horizontal: orow[p][tx * MW + q] = bias + sum_bb ATw[q][bb] t[p, bb][tx]
+                            let orow = &mut orow[..MH * tw * MW];
+                            for p in 0..MH {
+                                let tp = &t[p * AW * tw..(p + 1) * AW * tw];
+                                let op = &mut orow[p * tw * MW..(p + 1) * tw * MW];
+                                let mut tx = 0;
+                                while tx + LANES <= tw {
+                                    out_h::<AW, MW, LANES, W>(tp, tw, tx, bias, op);
+                                    tx += LANES;
+                                }
+                                while tx < tw {
+                                    out_h::<AW, MW, 1, W>(tp, tw, tx, bias, op);
+                                    tx += 1;
+                                }
+                            }
+                            // epilogue into the output rows
+                            for p in 0..MH {
+                                let oy = ty * MH + p;
+                                if oy >= ho {
+                                    break;
+                                }
+                                let o = ((b * cout + co) * ho + oy) * wo;
+                                let vals = &mut orow[p * tw * MW..][..wo];
+                                if let Some(res) = epi.res {
+                                    for (v, r) in vals.iter_mut().zip(&res[o..o + wo]) {
+                                        *v += r;
+                                    }
+                                }
+                                epi.act.apply_slice(vals);
+                                // SAFETY: o + wo <= n * cout * ho * wo (asserted above); tile rows
+                                // are disjoint, so blocks write disjoint output rows.
+                                unsafe {
+                                    std::ptr::copy_nonoverlapping(vals.as_ptr(), yp.0.add(o), wo)
+                                };
                             }
                         }
-                        epi.act.apply_slice(vals);
-                        // SAFETY: o + wo <= n * cout * ho * wo (asserted above); tile rows
-                        // are disjoint, so blocks write disjoint output rows.
-                        unsafe { std::ptr::copy_nonoverlapping(vals.as_ptr(), yp.0.add(o), wo) };
                     }
-                }
-            }
+                },
+            )
         },
     );
 }
@@ -811,14 +847,19 @@ mod exact {
         }
     }
 
-    /// Every transform against the f64 convolution at odd sizes (H 7, W 13, two images, 5 -> 3
-    /// channels), padding 0 and "same", with bias, residual and an activation, in one block
-    /// and in blocks of one tile row (blocks across the image boundary).
+    /// Every transform against the f64 convolution at odd sizes (H 7, W 13 and 37, two images,
+    /// 5 -> 3 channels), padding 0 and "same", with bias, residual and an activation, in one
+    /// block and in blocks of one tile row (blocks across the image boundary), on the baseline
+    /// and the AVX2 path (where the CPU has it): both within the bound, with the same bits.
     #[test]
     fn transforms_match_naive_f64_at_odd_sizes() {
         let mut rng = crate::ops::Rng::new(21);
-        let (n, cin, cout, h, w) = (2, 5, 3, 7, 13);
-        for kind in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H] {
+        let (n, cin, cout, h) = (2, 5, 3, 7);
+        // W 37: full groups of LANES tiles and a tail in every transform
+        for (kind, w) in [Kind::F2x2, Kind::F4x4, Kind::F4W, Kind::F4H]
+            .into_iter()
+            .flat_map(|k| [(k, 13), (k, 37)])
+        {
             let (kh, kw) = kind.kernel();
             for p in [(0, 0), (kh / 2, kw / 2)] {
                 for (act, epi_on) in [
@@ -841,28 +882,41 @@ mod exact {
                         .unwrap();
                     let ww = transform_weights(kind, &wt.data, cout, cin);
                     for block in [1, 1000] {
-                        let mut y = vec![f32::NAN; want.len()];
-                        let e = Epi {
-                            bias: b,
-                            res: r,
-                            act,
-                        };
-                        conv_blocked(&g, &x.data, &ww, e, &mut y, block);
-                        let e = err(&y, &want);
-                        assert!(
-                            e <= tol(kind),
-                            "{kind:?} pad {p:?} {act:?} block {block}: error {e:.2e} > {:.2e}",
-                            tol(kind)
-                        );
+                        let mut first: Option<Vec<f32>> = None;
+                        for isa in Isa::available() {
+                            let mut y = vec![f32::NAN; want.len()];
+                            let e = Epi {
+                                bias: b,
+                                res: r,
+                                act,
+                            };
+                            conv_blocked(&g, &x.data, &ww, e, &mut y, block, isa);
+                            let e = err(&y, &want);
+                            assert!(
+                                e <= tol(kind),
+                                "{kind:?} W {w} pad {p:?} {act:?} block {block} {isa:?}: \
+                                 error {e:.2e} > {:.2e}",
+                                tol(kind)
+                            );
+                            // the AVX2 path gives the baseline's bits
+                            match &first {
+                                None => first = Some(y),
+                                Some(f) => assert!(
+                                    f.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+                                    "{kind:?} W {w} pad {p:?} {act:?} {isa:?}: other bits"
+                                ),
+                            }
+                        }
                     }
                 }
             }
         }
     }
 
-    /// The policy: stride-1 3x3 layers of 64+ channels take F(2x2), 1x5 / 5x1 layers of 32+
-    /// channels the 1-D F(4,5); strided, 7x7, 1x1 and narrower layers keep the direct path
-    /// (no prepared data), and so do weights that are not graph constants.
+    /// The policy: stride-1 3x3 layers of 32+ channels take F(2x2), or F(4x4) where the layer
+    /// allows it (`Conv2d::allow_f4x4`), 1x5 / 5x1 layers of 32+ channels the 1-D F(4,5);
+    /// strided, 7x7, 1x1 and narrower layers keep the direct path (no prepared data), allowed
+    /// F(4x4) or not, and so do weights that are not graph constants.
     #[test]
     fn policy_takes_only_what_it_fits() {
         let prep = |op: &Conv2d, x: &[usize], w: &[usize]| {
@@ -881,9 +935,13 @@ mod exact {
         );
         assert_eq!(
             prep(&Conv2d::new(1, 1), &[1, 32, 9, 11], &[64, 32, 3, 3]),
+            Some(Kind::F2x2)
+        );
+        assert_eq!(
+            prep(&Conv2d::new(1, 1), &[1, 16, 9, 11], &[64, 16, 3, 3]),
             None
         );
-        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[32, 64, 3, 3]), None);
+        assert_eq!(prep(&Conv2d::new(1, 1), &x, &[16, 64, 3, 3]), None);
         let x32 = [1, 32, 9, 11];
         assert_eq!(
             prep(&Conv2d::new(1, 0).pad2(0, 2), &x32, &[32, 32, 1, 5]),
@@ -901,6 +959,23 @@ mod exact {
             ),
             None
         );
+        let f4 = Conv2d::new(1, 1).allow_f4x4();
+        assert_eq!(prep(&f4, &x, &[64, 64, 3, 3]), Some(Kind::F4x4));
+        assert_eq!(prep(&f4, &x, &[127, 64, 3, 3]), Some(Kind::F4x4));
+        assert_eq!(prep(&f4, &x, &[32, 64, 3, 3]), Some(Kind::F4x4));
+        assert_eq!(prep(&f4, &x, &[16, 64, 3, 3]), None);
+        assert_eq!(
+            prep(&Conv2d::new(2, 1).allow_f4x4(), &x, &[64, 64, 3, 3]),
+            None
+        );
+        assert_eq!(
+            prep(
+                &Conv2d::new(1, 0).pad2(0, 2).allow_f4x4(),
+                &x32,
+                &[32, 32, 1, 5]
+            ),
+            Some(Kind::F4W)
+        );
         assert_eq!(prep(&Conv2d::new(2, 1), &x, &[64, 64, 3, 3]), None);
         assert_eq!(prep(&Conv2d::new(1, 3), &x, &[64, 64, 7, 7]), None);
         assert_eq!(prep(&Conv2d::new(1, 0), &x, &[64, 64, 1, 1]), None);
@@ -912,6 +987,42 @@ mod exact {
         assert!(Conv2d::new(1, 1)
             .cpu_prepare(&[None, None], &[&x, &w])
             .is_none());
+    }
+
+    /// In the network, exactly the update blocks' convolutions allow F(4x4) (the layers whose
+    /// measured drift fits, module docs), and at least their five 3x3 layers of 32+ channels
+    /// per block take it; every other convolution keeps the F(2x2) / F(4,5) / direct policy.
+    #[test]
+    fn only_the_update_blocks_take_f4x4() {
+        let m = crate::model::Model::build(
+            &crate::weights::Weights::seeded(),
+            80,
+            144,
+            &Default::default(),
+        )
+        .unwrap();
+        let g = &m.graph;
+        let (mut allowed, mut taken) = (0, 0);
+        for node in g.nodes.iter().filter(|n| n.op.kind() == "conv2d") {
+            let f4 = format!("{:?}", node.op).contains("f4x4: true");
+            assert_eq!(
+                f4,
+                node.name.contains(".update_block_stair"),
+                "{}",
+                node.name
+            );
+            let shape = |i: usize| g.tensors[node.inputs[i].idx()].shape.clone();
+            let geo = super::super::conv_geo(&shape(0), &shape(1), 4, [1; 3], [0, 1, 1]);
+            if f4 {
+                allowed += 1;
+                let kind = geo.ok().and_then(|g| choose(&g, true));
+                taken += (kind == Some(Kind::F4x4)) as usize;
+            }
+        }
+        assert!(
+            allowed > 0 && taken >= 2 * 5,
+            "{allowed} allowed, {taken} take F(4x4)"
+        );
     }
 
     /// A compiled CPU program runs the prepared (transformed) weights: bit for bit the op's
@@ -978,9 +1089,11 @@ mod exact {
 mod speed {
     use super::*;
 
-    /// Times the direct path and every transform that fits at the network's 2-D shapes, in
-    /// one run, medians of 5 (`cargo test --release --lib winograd::speed -- --ignored
-    /// --nocapture`): where the policy's numbers come from. A measurement, not a test.
+    /// Times the direct path and every transform that fits at the network's 2-D shapes, each
+    /// transform on every code path this CPU has (baseline, AVX2), in one run, medians of 5
+    /// (`cargo test --release --lib winograd::speed -- --ignored --nocapture`; `BICMP_SHAPES=
+    /// 64,32` keeps the shapes whose Cin,Cout start so, `BICMP_MAX_TILES=N` another cap on the
+    /// tiles per block): where the policy's numbers come from. A measurement, not a test.
     #[test]
     #[ignore = "measurement: prints timings"]
     fn print_speed() {
@@ -1009,7 +1122,14 @@ mod speed {
             (512, 512, 30, 40, (3, 3)),
             (16, 16, 480, 640, (3, 3)),
         ];
+        let only = std::env::var("BICMP_SHAPES").ok();
         for &(cin, cout, h, w, k) in shapes {
+            if only
+                .as_ref()
+                .is_some_and(|o| !format!("{cin},{cout},{h}").starts_with(o.as_str()))
+            {
+                continue;
+            }
             let p = (k.0 / 2, k.1 / 2);
             let x = rng.tensor(&[1, cin, h, w], 1.0);
             let wt = rng.tensor(&[cout, cin, k.0, k.1], 0.1);
@@ -1042,8 +1162,16 @@ mod speed {
                     res: None,
                     act: Act::None,
                 };
-                let t = time(&mut || conv(&g, &x.data, &ww, e, &mut y));
-                line += &format!(", {kind:?} {t:.1} ms ({:.2}x)", direct / t);
+                // BICMP_MAX_TILES: another cap on the tiles per block
+                let max_tiles = std::env::var("BICMP_MAX_TILES")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(MAX_TILES);
+                let block = block_tiles(kind, cin, cout, max_tiles);
+                for isa in Isa::available() {
+                    let t = time(&mut || conv_blocked(&g, &x.data, &ww, e, &mut y, block, isa));
+                    line += &format!(", {kind:?} {isa:?} {t:.1} ms ({:.2}x)", direct / t);
+                }
             }
             println!("{line}");
         }
