@@ -13,9 +13,13 @@ struct Params {
     dst_off: u32,
 }
 
+// Storage types (type defines set by the op: f16 in f16 programs); loads convert to f32.
+alias XT = f32;
+alias YT = f32;
+
 @group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var<storage, read> X: array<f32>;
-@group(0) @binding(2) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(1) var<storage, read> X: array<XT>;
+@group(0) @binding(2) var<storage, read_write> Y: array<YT>;
 
 const WG: u32 = 256u;
 
@@ -29,5 +33,5 @@ fn copy_rows(@builtin(local_invocation_index) lid: u32,
     }
     let o = i / P.row;
     let j = i - o * P.row;
-    Y[P.dst_off + o * P.dst_row + j] = X[P.src_off + o * P.src_row + j];
+    Y[P.dst_off + o * P.dst_row + j] = YT(X[P.src_off + o * P.src_row + j]);
 }

@@ -16,10 +16,10 @@
 const W4: u32 = 0u;
 const W1: u32 = 1u;
 //!for u in 0..W4
-@group(0) @binding(2) var<storage, read> Wp: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> Wp: array<vec4<WT>>;
 //!end
 //!for u in 0..W1
-@group(0) @binding(2) var<storage, read> Wp: array<f32>;
+@group(0) @binding(2) var<storage, read> Wp: array<WT>;
 //!end
 
 const TM: u32 = 4u;
@@ -110,7 +110,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
                 let ci = ci0 + kk;
                 var v = 0.0;
                 if (m < P.cout && ci < P.cin) {
-                    v = Wp[(wk + ci) * P.coutp + m];
+                    v = f32(Wp[(wk + ci) * P.coutp + m]);
                 }
                 As[(kk * BM + mm) / 4u][mm % 4u] = v;
             }
@@ -123,7 +123,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
                 let ci = ci0 + kk;
                 var v = vec4<f32>(0.0);
                 if (m < P.coutp && ci < P.cin) {
-                    v = Wp[((wk + ci) * P.coutp + m) / 4u];
+                    v = vec4<f32>(Wp[((wk + ci) * P.coutp + m) / 4u]);
                 }
                 As[kk * (BM / 4u) + mq] = v;
             }
@@ -135,7 +135,7 @@ fn main(@builtin(local_invocation_index) lid: u32,
                 let ci = ci0 + kk;
                 var v = 0.0;
                 if (ok{c} && ci < P.cin) {
-                    v = X[off{c} + ci * dhw];
+                    v = f32(X[off{c} + ci * dhw]);
                 }
                 let nn = lid % LW + {c}u * LW;
                 Bs[(kk * BN + nn) / 4u][nn % 4u] = v;

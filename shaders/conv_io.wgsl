@@ -26,11 +26,19 @@ struct Params {
     has_bias: u32, has_res: u32,
 }
 
+// Storage types of the bindings (type defines set by the op: f16 in f16 programs); every
+// load converts to f32 and the accumulation is f32.
+alias XT = f32;
+alias WT = f32;
+alias BT = f32;
+alias RT = f32;
+alias YT = f32;
+
 @group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var<storage, read> X: array<f32>;
-@group(0) @binding(3) var<storage, read> Bias: array<f32>;
-@group(0) @binding(4) var<storage, read> Res: array<f32>;
-@group(0) @binding(5) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(1) var<storage, read> X: array<XT>;
+@group(0) @binding(3) var<storage, read> Bias: array<BT>;
+@group(0) @binding(4) var<storage, read> Res: array<RT>;
+@group(0) @binding(5) var<storage, read_write> Y: array<YT>;
 
 const TRANSPOSED: bool = false;
 
@@ -130,11 +138,11 @@ fn conv_store(img: u32, m: u32, i: u32, acc: f32) {
     }
     var v = acc;
     if (P.has_bias != 0u) {
-        v += Bias[m];
+        v += f32(Bias[m]);
     }
     let o = (img * P.cout + m) * (P.od * P.oh * P.ow) + i;
     if (P.has_res != 0u) {
-        v += Res[o];
+        v += f32(Res[o]);
     }
-    Y[o] = activate(v, P.act, P.alpha);
+    Y[o] = YT(activate(v, P.act, P.alpha));
 }

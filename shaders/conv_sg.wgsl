@@ -15,7 +15,7 @@
 // Geometry, parameters, bindings and epilogue: conv_io.wgsl.
 //!include conv_io.wgsl
 
-@group(0) @binding(2) var<storage, read> Wp: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> Wp: array<vec4<WT>>;
 
 // Output channels per invocation, BM = 4 * BQ (8, 16 or 32), positions per invocation
 // (BM * RN = 32 accumulators), invocations per workgroup.
@@ -71,10 +71,10 @@ fn main(@builtin(local_invocation_index) lid: u32,
         var wk = tap.widx * P.cin * wrow + wl;
         for (var ci = 0u; ci < P.cin; ci++) {
 //!for j in 0..RN
-            let xx{j} = vec4<f32>(select(0.0, X[xo{j}], ok{j}));
+            let xx{j} = vec4<f32>(select(0.0, f32(X[xo{j}]), ok{j}));
             xo{j} += step{j};
 //!end
-            let wv = Wp[wk];
+            let wv = vec4<f32>(Wp[wk]);
             wk += wrow;
 //!for q in 0..BQ
             let bq{q} = subgroupBroadcast(wv, {q}u);

@@ -12,10 +12,16 @@ struct Params {
     shift: f32,
 }
 
+// Storage types (type defines set by the op; f16 in f16 programs, and the two sides of
+// ops::Cast): loads convert to f32, the arithmetic is f32, stores round once.
+alias XT = f32;
+alias YT = f32;
+alias ZT = f32;
+
 @group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var<storage, read> X: array<f32>;
-@group(0) @binding(2) var<storage, read_write> Y: array<f32>;
-@group(0) @binding(3) var<storage, read> Z: array<f32>;
+@group(0) @binding(1) var<storage, read> X: array<XT>;
+@group(0) @binding(2) var<storage, read_write> Y: array<YT>;
+@group(0) @binding(3) var<storage, read> Z: array<ZT>;
 
 const WG: u32 = 256u;
 
@@ -26,7 +32,7 @@ fn unary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
     if (i >= P.n) {
         return;
     }
-    Y[i] = activate(X[i], P.act, P.alpha);
+    Y[i] = YT(activate(f32(X[i]), P.act, P.alpha));
 }
 
 // Binary op codes: replaced by the preprocessor with ops::BinOp's (placeholders here).
@@ -41,15 +47,15 @@ fn binary(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     if (i >= P.n) {
         return;
     }
-    let a = X[i];
-    let b = Z[i];
+    let a = f32(X[i]);
+    let b = f32(Z[i]);
     var v: f32;
     switch P.op {
         case BIN_SUB: { v = a - b; }
         case BIN_MUL: { v = a * b; }
         case BIN_ADD, default: { v = a + b; }
     }
-    Y[i] = activate(v, P.act, P.alpha);
+    Y[i] = YT(activate(v, P.act, P.alpha));
 }
 
 // y = scale * x + shift
@@ -59,5 +65,5 @@ fn affine(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     if (i >= P.n) {
         return;
     }
-    Y[i] = P.scale * X[i] + P.shift;
+    Y[i] = YT(P.scale * f32(X[i]) + P.shift);
 }

@@ -53,8 +53,14 @@ fn reduce_red(lid: u32) -> vec2<f32> {
     return r;
 }
 
+// Storage types of the values (type defines set by the ops: f16 in f16 programs); the
+// statistics (Part, Stats), the batch-norm parameters and all arithmetic stay f32.
+alias XT = f32;
+alias RT = f32;
+alias YT = f32;
+
 // ---- in_stats: X -> Part[2 * group + {0, 1}] = (mean, M2) of one piece ----
-@group(0) @binding(1) var<storage, read> SX: array<f32>;
+@group(0) @binding(1) var<storage, read> SX: array<XT>;
 @group(0) @binding(2) var<storage, read_write> SPart: array<f32>;
 
 @compute @workgroup_size(WG)
@@ -74,7 +80,7 @@ fn in_stats(@builtin(local_invocation_index) lid: u32,
 //!for k in 0..VPT
     var v{k} = 0.0;
     if ({k}u * WG + lid < n) {
-        v{k} = SX[base + {k}u * WG + lid];
+        v{k} = f32(SX[base + {k}u * WG + lid]);
     }
     s += v{k};
 //!end
@@ -155,10 +161,10 @@ fn in_finish(@builtin(local_invocation_index) lid: u32,
 }
 
 // ---- in_apply: y = act((x - mean) * rstd + residual) ----
-@group(0) @binding(1) var<storage, read> AX: array<f32>;
+@group(0) @binding(1) var<storage, read> AX: array<XT>;
 @group(0) @binding(2) var<storage, read> AStats: array<f32>;
-@group(0) @binding(3) var<storage, read> ARes: array<f32>;
-@group(0) @binding(4) var<storage, read_write> AY: array<f32>;
+@group(0) @binding(3) var<storage, read> ARes: array<RT>;
+@group(0) @binding(4) var<storage, read_write> AY: array<YT>;
 
 @compute @workgroup_size(WG)
 fn in_apply(@builtin(local_invocation_index) lid: u32,
@@ -169,20 +175,20 @@ fn in_apply(@builtin(local_invocation_index) lid: u32,
         return;
     }
     let plane = i / P.hw;
-    var v = (AX[i] - AStats[2u * plane]) * AStats[2u * plane + 1u];
+    var v = (f32(AX[i]) - AStats[2u * plane]) * AStats[2u * plane + 1u];
     if (P.has_res != 0u) {
-        v += ARes[i];
+        v += f32(ARes[i]);
     }
-    AY[i] = activate(v, P.act, P.alpha);
+    AY[i] = YT(activate(v, P.act, P.alpha));
 }
 
 // ---- bn: eval BatchNorm over [n, c, inner] ----
-@group(0) @binding(1) var<storage, read> BX: array<f32>;
+@group(0) @binding(1) var<storage, read> BX: array<XT>;
 @group(0) @binding(2) var<storage, read> BW: array<f32>;
 @group(0) @binding(3) var<storage, read> BB: array<f32>;
 @group(0) @binding(4) var<storage, read> BM: array<f32>;
 @group(0) @binding(5) var<storage, read> BV: array<f32>;
-@group(0) @binding(6) var<storage, read_write> BY: array<f32>;
+@group(0) @binding(6) var<storage, read_write> BY: array<YT>;
 
 @compute @workgroup_size(WG)
 fn bn(@builtin(local_invocation_index) lid: u32,
@@ -195,5 +201,5 @@ fn bn(@builtin(local_invocation_index) lid: u32,
     let c = (i / P.inner) % P.c;
     let a = BW[c] / sqrt(BV[c] + P.eps);
     let b = BB[c] - BM[c] * a;
-    BY[i] = activate(BX[i] * a + b, P.act, P.alpha);
+    BY[i] = YT(activate(f32(BX[i]) * a + b, P.act, P.alpha));
 }

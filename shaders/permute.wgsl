@@ -10,9 +10,13 @@ struct Params {
     s0: u32, s1: u32, s2: u32, s3: u32, s4: u32, s5: u32,
 }
 
+// Storage types (type defines set by the op: f16 in f16 programs); loads convert to f32.
+alias XT = f32;
+alias YT = f32;
+
 @group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var<storage, read> X: array<f32>;
-@group(0) @binding(2) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(1) var<storage, read> X: array<XT>;
+@group(0) @binding(2) var<storage, read_write> Y: array<YT>;
 
 const WG: u32 = 256u;
 
@@ -32,5 +36,5 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
         rem = rem / dims[a];
         src += i * strides[a];
     }
-    Y[o] = X[src];
+    Y[o] = YT(X[src]);
 }

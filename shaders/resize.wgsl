@@ -15,9 +15,13 @@ struct Params {
     out_scale: f32,
 }
 
+// Storage types (type defines set by the op: f16 in f16 programs); loads convert to f32.
+alias XT = f32;
+alias YT = f32;
+
 @group(0) @binding(0) var<uniform> P: Params;
-@group(0) @binding(1) var<storage, read> X: array<f32>;
-@group(0) @binding(2) var<storage, read_write> Y: array<f32>;
+@group(0) @binding(1) var<storage, read> X: array<XT>;
+@group(0) @binding(2) var<storage, read_write> Y: array<YT>;
 
 const WG: u32 = 256u;
 
@@ -48,8 +52,8 @@ fn avgpool2(@builtin(local_invocation_index) lid: u32,
     let oy = pos.y;
     let ox = pos.z;
     let b = plane * P.h * P.w + 2u * oy * P.w + 2u * ox;
-    let s = ((X[b] + X[b + 1u]) + X[b + P.w]) + X[b + P.w + 1u];
-    Y[i] = s * 0.25;
+    let s = ((f32(X[b]) + f32(X[b + 1u])) + f32(X[b + P.w])) + f32(X[b + P.w + 1u]);
+    Y[i] = YT(s * 0.25);
 }
 
 // Nearest x2: y[oy, ox] = x[oy / 2, ox / 2].
@@ -65,7 +69,7 @@ fn nearest2(@builtin(local_invocation_index) lid: u32,
     let plane = pos.x;
     let oy = pos.y;
     let ox = pos.z;
-    Y[i] = X[plane * P.h * P.w + (oy / 2u) * P.w + ox / 2u];
+    Y[i] = YT(X[plane * P.h * P.w + (oy / 2u) * P.w + ox / 2u]);
 }
 
 struct Lin {
@@ -105,10 +109,10 @@ fn bilinear(@builtin(local_invocation_index) lid: u32,
     let ly = lin(P.scale_h, oy, P.h, P.ho);
     let lx = lin(P.scale_w, ox, P.w, P.wo);
     let b = plane * P.h * P.w;
-    let v00 = X[b + ly.i0 * P.w + lx.i0];
-    let v01 = X[b + ly.i0 * P.w + lx.i1];
-    let v10 = X[b + ly.i1 * P.w + lx.i0];
-    let v11 = X[b + ly.i1 * P.w + lx.i1];
+    let v00 = f32(X[b + ly.i0 * P.w + lx.i0]);
+    let v01 = f32(X[b + ly.i0 * P.w + lx.i1]);
+    let v10 = f32(X[b + ly.i1 * P.w + lx.i0]);
+    let v11 = f32(X[b + ly.i1 * P.w + lx.i1]);
     // PyTorch's two CPU kernels with their compiler's FMA contractions (see ops/resize.rs).
     var v: f32;
     if (P.order == 1u) {
@@ -120,5 +124,5 @@ fn bilinear(@builtin(local_invocation_index) lid: u32,
         let t1 = fma(v10, lx.l0, v11 * lx.l1);
         v = fma(t0, ly.l0, t1 * ly.l1);
     }
-    Y[i] = v * P.out_scale;
+    Y[i] = YT(v * P.out_scale);
 }

@@ -156,6 +156,15 @@ impl Kernel {
         self.defines.push((name, v));
         self
     }
+    /// The storage type of a binding: the shader's `alias name = f32;` line becomes
+    /// `alias name = f16;` for [`DType::F16`] (see `shaders.rs`). F32 adds no define, so
+    /// f32 programs compile exactly the shaders they always did.
+    pub fn dtype(self, name: &'static str, t: crate::graph::DType) -> Kernel {
+        match t {
+            crate::graph::DType::F32 => self,
+            crate::graph::DType::F16 => self.define(name, t.define()),
+        }
+    }
 }
 
 impl Gpu {
@@ -439,6 +448,20 @@ impl Gpu {
         Ok(b)
     }
 
+    /// Upload f32 data into a new storage buffer holding it as `dtype` (f16: rounded to
+    /// nearest even, padded to a whole word).
+    pub fn upload_as(
+        &self,
+        label: &str,
+        data: &[f32],
+        dtype: crate::graph::DType,
+    ) -> Result<wgpu::Buffer> {
+        match dtype {
+            crate::graph::DType::F32 => self.upload(label, data),
+            crate::graph::DType::F16 => self.upload_u32(label, &f16_words(data)),
+        }
+    }
+
     /// Upload raw 32-bit words into a new storage buffer.
     pub fn upload_u32(&self, label: &str, data: &[u32]) -> Result<wgpu::Buffer> {
         let b = self.storage_buffer(label, (data.len() * 4) as u64)?;
@@ -489,6 +512,15 @@ impl Gpu {
             .into_iter()
             .map(f32::from_bits)
             .collect())
+    }
+
+    /// Read `len` f16 values starting at value `offset` (even) of a buffer, as f32.
+    pub fn read_f16(&self, buf: &wgpu::Buffer, offset: usize, len: usize) -> Result<Vec<f32>> {
+        if offset % 2 != 0 {
+            bail!("internal: f16 readback at odd offset {offset}");
+        }
+        let words = self.read_u32(buf, offset / 2, len.div_ceil(2))?;
+        Ok(f16_values(&words, len))
     }
 
     /// Block until all submitted work is done.
@@ -793,6 +825,30 @@ pub fn error_text(e: &wgpu::Error) -> String {
     parts.retain(|p| !p.is_empty());
     parts.dedup();
     parts.join(": ")
+}
+
+/// `data` as f16 (round to nearest even), two values per little-endian word, the last word
+/// padded with zero.
+pub fn f16_words(data: &[f32]) -> Vec<u32> {
+    data.chunks(2)
+        .map(|c| {
+            let lo = half::f16::from_f32(c[0]).to_bits() as u32;
+            let hi = c
+                .get(1)
+                .map_or(0, |&v| half::f16::from_f32(v).to_bits() as u32);
+            lo | (hi << 16)
+        })
+        .collect()
+}
+
+/// The first `len` f16 values of `words` (see [`f16_words`]) as f32 (exact).
+pub fn f16_values(words: &[u32], len: usize) -> Vec<f32> {
+    words
+        .iter()
+        .flat_map(|&w| [w as u16, (w >> 16) as u16])
+        .take(len)
+        .map(|b| half::f16::from_bits(b).to_f32())
+        .collect()
 }
 
 pub fn fmt_bytes(b: u64) -> String {

@@ -26,7 +26,8 @@ pub enum KernelFamily {
 pub enum Precision {
     #[default]
     F32,
-    /// f16 storage with f32 accumulation (needs `SHADER_F16`; not implemented yet).
+    /// f16 storage of activations and weights with f32 accumulation (needs `SHADER_F16`;
+    /// the GPU backend only; see [`crate::graph::precision`]).
     F16,
 }
 
@@ -282,7 +283,6 @@ impl Gpu {
                     self.info.name
                 );
             }
-            bail!("--precision f16: not implemented yet (use --precision f32)");
         }
         let subgroup_lanes = match p.family {
             KernelFamily::Portable => None,
@@ -303,7 +303,7 @@ impl Gpu {
     pub fn policy_report(&self) -> String {
         let (fam, why) = self.auto_family();
         let f16 = if self.has_f16() {
-            "SHADER_F16 present (f16 kernels not implemented yet)"
+            "available (SHADER_F16: f16 storage, f32 accumulation)"
         } else {
             "no SHADER_F16"
         };
@@ -401,7 +401,8 @@ mod tests {
     }
 
     /// On the test adapter: auto resolves as `auto_family` says, an explicit family the
-    /// adapter cannot serve is a one-line error, and f16 is refused on one line.
+    /// adapter cannot serve is a one-line error, and f16 resolves where the adapter has
+    /// SHADER_F16 and is refused on one line where it has not.
     #[test]
     fn policy_resolves_on_the_test_adapter() {
         let Some(crate::backend::Backend::Gpu(g)) = crate::ops::harness::test_gpu() else {
@@ -423,16 +424,18 @@ mod tests {
                 assert!(e.starts_with("--kernels subgroup: adapter"), "{e}");
             }
         }
-        let e = g
-            .kernels(&KernelPolicy {
-                precision: Precision::F16,
-                ..Default::default()
-            })
-            .unwrap_err()
-            .0;
-        assert!(
-            e.starts_with("--precision f16: ") && !e.contains('\n'),
-            "{e}"
-        );
+        let f16 = g.kernels(&KernelPolicy {
+            precision: Precision::F16,
+            ..Default::default()
+        });
+        if g.has_f16() {
+            assert_eq!(f16.unwrap().precision, Precision::F16);
+        } else {
+            let e = f16.unwrap_err().0;
+            assert!(
+                e.starts_with("--precision f16: adapter") && !e.contains('\n'),
+                "{e}"
+            );
+        }
     }
 }

@@ -8,6 +8,10 @@
 //!   [`crate::ops::BinOp::WGSL_CONSTS`]), whatever the file says;
 //! - a *define* `(NAME, value)` replaces the line `const NAME: T = ...;` with the given value,
 //!   so one source gives several tile configurations (workgroup arrays need `const` sizes);
+//! - a *type define* `(NAME, 16 | 32)` replaces the line `alias NAME = f32;` (or `f16`) with
+//!   `alias NAME = f16;` / `f32`: the storage type of a binding (`var<storage> X:
+//!   array<XT>`, loads written `f32(X[i])`, stores `XT(v)`), so one source serves both
+//!   precisions; `enable f16;` is prepended when any alias resolves to f16;
 //! - `//!for i in 0..N` ... `//!end` repeats its lines with `{i}` replaced by 0..N-1 (N a
 //!   literal or an integer const): register-blocked inner loops become straight-line code
 //!   with scalar accumulators, which lavapipe (and every driver) keeps in registers.
@@ -112,7 +116,8 @@ pub fn preprocess(name: &str, defines: &[(&str, i64)]) -> Result<Preprocessed> {
     for (i, u) in used.iter().enumerate() {
         if !u {
             bail!(
-                "shader {name}: define {} matches no `const {}` line",
+                "shader {name}: define {} matches no `const {}` or `alias {}` line",
+                defines[i].0,
                 defines[i].0,
                 defines[i].0
             );
@@ -123,8 +128,22 @@ pub fn preprocess(name: &str, defines: &[(&str, i64)]) -> Result<Preprocessed> {
         text: String::new(),
         lines: Vec::new(),
     };
+    if lines.iter().any(|(l, _)| is_f16_alias(l)) {
+        out.text.push_str("enable f16;\n");
+        let fname = SHADERS
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map_or("?", |(n, _)| *n);
+        out.lines.push((fname, 0));
+    }
     unroll(&lines, &consts, &[], &mut out)?;
     Ok(out)
+}
+
+/// Whether a (preprocessed) line declares a type alias to f16.
+fn is_f16_alias(l: &str) -> bool {
+    let t = l.trim_start();
+    t.starts_with("alias ") && t.trim_end().ends_with("= f16;")
 }
 
 /// Integer `const NAME: u32|i32 = <expr>;` values, where expr is a sum of products of
@@ -272,6 +291,23 @@ fn expand(
             continue;
         }
         let mut text = line.to_string();
+        if let Some(rest) = t.strip_prefix("alias ") {
+            if let Some((aname, _)) = rest.split_once('=') {
+                let aname = aname.trim();
+                if let Some(k) = defines.iter().position(|(d, _)| *d == aname) {
+                    used[k] = true;
+                    let ty = match defines[k].1 {
+                        16 => "f16",
+                        32 => "f32",
+                        v => bail!(
+                            "shaders/{fname}:{}: type define {aname} = {v} (expected 16 or 32)",
+                            i + 1
+                        ),
+                    };
+                    text = format!("alias {aname} = {ty};");
+                }
+            }
+        }
         if let Some(rest) = t.strip_prefix("const ") {
             if let Some((lhs, _)) = rest.split_once('=') {
                 if let Some((cname, ty)) = lhs.split_once(':') {

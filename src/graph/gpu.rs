@@ -73,6 +73,7 @@ pub struct GpuProgram {
     pub(super) views: Vec<View>,
     pub(super) tensor_buf: Vec<Option<BufRef>>,
     pub(super) tensor_numel: Vec<usize>,
+    pub(super) tensor_dtype: Vec<super::DType>,
     pub(super) tensor_names: Vec<String>,
     pub(super) node_names: Vec<String>,
     pub(super) steps: Vec<Step>,
@@ -265,6 +266,7 @@ impl GpuProgram {
             views,
             tensor_buf: rec.tensor_buf,
             tensor_numel: g.tensors.iter().map(|t| t.numel()).collect(),
+            tensor_dtype: g.tensors.iter().map(|t| t.dtype).collect(),
             tensor_names: g.tensors.iter().map(|t| t.name.clone()).collect(),
             node_names: g.nodes.iter().map(|n| n.name.clone()).collect(),
             steps,
@@ -293,6 +295,7 @@ impl GpuProgram {
     /// Upload an input tensor (call before every run: an input's memory is reused once its
     /// last reader has run).
     pub fn set_input(&self, id: TensorId, data: &[f32]) -> Result<()> {
+        self.check_f32_input(id)?;
         let n = self.tensor_numel[id.idx()];
         if data.len() != n {
             bail!(
@@ -313,6 +316,7 @@ impl GpuProgram {
     /// Copy an input from a device buffer (e.g. an event representation made on the GPU):
     /// no CPU round trip. `src` must hold at least the input's values.
     pub fn set_input_buffer(&self, id: TensorId, src: &wgpu::Buffer) -> Result<()> {
+        self.check_f32_input(id)?;
         let n = self.tensor_numel[id.idx()];
         let bytes = n as u64 * 4;
         if src.size() < bytes {
@@ -331,12 +335,33 @@ impl GpuProgram {
         Ok(())
     }
 
-    /// Read a tensor back (only meaningful for outputs/kept tensors after `run`, or for the
-    /// outputs of the node just run in `run_nodes`).
+    /// Graph inputs are stored in f32 in every program ([`super::precision`]).
+    fn check_f32_input(&self, id: TensorId) -> Result<()> {
+        if self.tensor_dtype[id.idx()] != super::DType::F32 {
+            bail!(
+                "internal: input '{}' is stored as {}",
+                self.tensor_names[id.idx()],
+                self.tensor_dtype[id.idx()].name()
+            );
+        }
+        Ok(())
+    }
+
+    /// The storage type of a tensor in this program.
+    pub fn dtype(&self, id: TensorId) -> super::DType {
+        self.tensor_dtype[id.idx()]
+    }
+
+    /// Read a tensor back as f32 (f16 values convert exactly); only meaningful for
+    /// outputs/kept tensors after `run`, or for the outputs of the node just run in
+    /// `run_nodes`.
     pub fn read(&self, id: TensorId) -> Result<Vec<f32>> {
         let (buf, offset) = self.view_of(id)?;
-        self.gpu
-            .read_f32(buf, (offset / 4) as usize, self.tensor_numel[id.idx()])
+        let n = self.tensor_numel[id.idx()];
+        match self.tensor_dtype[id.idx()] {
+            super::DType::F32 => self.gpu.read_f32(buf, (offset / 4) as usize, n),
+            super::DType::F16 => self.gpu.read_f16(buf, (offset / 2) as usize, n),
+        }
     }
 
     pub(super) fn encode(&self, enc: &mut wgpu::CommandEncoder, steps: &[Step]) {

@@ -10,6 +10,7 @@ pub mod cpu;
 mod debug;
 pub mod gpu;
 pub mod plan;
+pub mod precision;
 mod program;
 pub mod record;
 
@@ -45,6 +46,62 @@ pub enum TensorKind {
     Value,
 }
 
+/// The element type a tensor is stored in. Graphs are built in f32 (the CPU backend computes
+/// in f32 only); a GPU program compiled with `--precision f16` stores the values and
+/// constants of the ops that have f16 kernels as f16 ([`precision::lower_f16`]), and every
+/// kernel accumulates in f32 whatever it loads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum DType {
+    #[default]
+    F32,
+    F16,
+}
+
+impl DType {
+    /// Bytes of one element.
+    pub fn size(self) -> u64 {
+        match self {
+            DType::F32 => 4,
+            DType::F16 => 2,
+        }
+    }
+    /// Bytes of `numel` elements, rounded up to whole 32-bit words (buffers, copies and the
+    /// guard words work in words).
+    pub fn bytes(self, numel: usize) -> u64 {
+        (numel as u64 * self.size()).div_ceil(4) * 4
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::F16 => "f16",
+        }
+    }
+    /// The value of a shader type define (`alias XT = f32;` lines, see
+    /// [`crate::gpu::Kernel::dtype`]): the type's bits.
+    pub fn define(self) -> i64 {
+        match self {
+            DType::F32 => 32,
+            DType::F16 => 16,
+        }
+    }
+}
+
+/// For [`Op::gpu_dtypes`]: every input and output in f16.
+pub fn all_f16(n_inputs: usize, n_outputs: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+    Some((vec![DType::F16; n_inputs], vec![DType::F16; n_outputs]))
+}
+
+/// For [`Op::gpu_dtypes`] of ops that keep their inputs' precision (elementwise, layout and
+/// resampling ops): f16 when every input is stored as f16, else f32 (so a value kept in f32
+/// on purpose, e.g. the disparity, stays f32 through them).
+pub fn follow_f16(have: &[DType], n_outputs: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+    if !have.is_empty() && have.iter().all(|&t| t == DType::F16) {
+        all_f16(have.len(), n_outputs)
+    } else {
+        None
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct TensorInfo {
     pub name: String,
@@ -52,14 +109,17 @@ pub struct TensorInfo {
     pub kind: TensorKind,
     /// Index of the producing node for values.
     pub producer: Option<usize>,
+    /// The storage type (f32 in every graph the model builds; see [`DType`]).
+    pub dtype: DType,
 }
 
 impl TensorInfo {
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }
+    /// Bytes of storage in its dtype (whole 32-bit words).
     pub fn bytes(&self) -> u64 {
-        self.numel() as u64 * 4
+        self.dtype.bytes(self.numel())
     }
 }
 
@@ -77,6 +137,8 @@ pub struct GpuTensor {
     pub shape: Vec<usize>,
     /// A constant in the layout the op asked for through [`Op::gpu_constant_layout`].
     pub relaid: bool,
+    /// The element type of the buffer (f16 only for ops whose [`Op::gpu_dtypes`] asks for it).
+    pub dtype: DType,
 }
 
 impl GpuTensor {
@@ -143,6 +205,15 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     fn cpu_prepared(&self, inputs: &[&Tensor], _prepared: &Prepared, outputs: &mut [Tensor]) {
         self.cpu(inputs, outputs)
     }
+    /// GPU programs in f16 (`--precision f16`): the storage types this op's kernels read
+    /// and write, as `(inputs, outputs)`, given the types its inputs are stored in (`have`;
+    /// graph constants count as f16: they can be uploaded in either), each kernel
+    /// accumulating in f32. `None` (the default): f32 only; the compiler converts f16
+    /// inputs to f32 and the outputs back where f16 readers want them
+    /// ([`precision::lower_f16`]). An op kept in f32 on purpose says why in its docs.
+    fn gpu_dtypes(&self, _have: &[DType], _n_outputs: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        None
+    }
     /// Multiply-accumulate count (for benchmarks and the cost report).
     fn macs(&self, _inputs: &[&[usize]], _outputs: &[&[usize]]) -> u64 {
         0
@@ -154,7 +225,8 @@ pub struct Node {
     pub name: String,
     /// The part of the network it belongs to (per-stage timings and plans); "" when untagged.
     pub stage: &'static str,
-    pub op: Box<dyn Op>,
+    /// Shared, so that a lowered copy of the graph ([`precision::lower_f16`]) reuses the ops.
+    pub op: Arc<dyn Op>,
     pub inputs: Vec<TensorId>,
     pub outputs: Vec<TensorId>,
 }
@@ -187,6 +259,7 @@ impl Graph {
             shape: shape.to_vec(),
             kind,
             producer,
+            dtype: DType::F32,
         });
         id
     }
@@ -269,7 +342,7 @@ impl Graph {
         self.nodes.push(Node {
             name: name.to_string(),
             stage: self.stage,
-            op,
+            op: Arc::from(op),
             inputs: inputs.to_vec(),
             outputs: ids.clone(),
         });

@@ -114,12 +114,25 @@ fn cpu_prepare(graph: &Graph) -> Vec<Option<super::Prepared>> {
 
 pub struct Program {
     graph: Arc<Graph>,
+    /// The graph the backend runs: `graph` itself, or its f16 lowering
+    /// ([`super::precision::lower_f16`]: the same tensor ids, casts added).
+    exec: Arc<Graph>,
+    /// Per node of `exec`: the node of `graph` it belongs to (`None`: the same nodes).
+    origin: Option<Vec<usize>>,
     keep: Vec<TensorId>,
     inner: Inner,
 }
 
 impl Program {
     pub fn compile(backend: &Backend, graph: Arc<Graph>, opts: CompileOptions) -> Result<Program> {
+        let (mut exec, mut origin) = (graph.clone(), None);
+        if let Backend::Gpu(gpu) = backend {
+            if gpu.kernels(&opts.kernels)?.precision == crate::gpu::Precision::F16 {
+                let l = super::precision::lower_f16(&graph)?;
+                exec = Arc::new(l.graph);
+                origin = Some(l.origin);
+            }
+        }
         let inner = match backend {
             Backend::Cpu => Inner::Cpu {
                 inputs: HashMap::new(),
@@ -131,10 +144,12 @@ impl Program {
                 values: HashMap::new(),
                 peak: 0,
             },
-            Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(gpu.clone(), &graph, &opts)?),
+            Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(gpu.clone(), &exec, &opts)?),
         };
         Ok(Program {
             graph,
+            exec,
+            origin,
             keep: opts.keep,
             inner,
         })
@@ -142,6 +157,12 @@ impl Program {
 
     pub fn graph(&self) -> &Graph {
         &self.graph
+    }
+
+    /// The graph the backend runs: [`Program::graph`], or in an f16 GPU program its lowering
+    /// (every tensor's storage type set, casts inserted; see [`super::precision`]).
+    pub fn executed_graph(&self) -> &Graph {
+        &self.exec
     }
 
     pub fn gpu_program(&self) -> Option<&GpuProgram> {
@@ -211,7 +232,7 @@ impl Program {
         want: &[TensorId],
         sink: &mut dyn FnMut(TensorId, Tensor),
     ) -> Result<()> {
-        let graph = self.graph.clone();
+        let graph = self.exec.clone();
         match &mut self.inner {
             Inner::Cpu { .. } => {
                 let mut obs = |_: usize, outs: &[(TensorId, &Tensor)]| {
@@ -242,12 +263,23 @@ impl Program {
     }
 
     /// Run once and time every node (GPU: timestamp queries where available, one pass per
-    /// node; CPU: wall clock). Returns seconds per node, in graph order.
+    /// node; CPU: wall clock). Returns seconds per node, in graph order (an f16 program's
+    /// casts count to the node that reads them).
     pub fn profile(&mut self) -> Result<Vec<f64>> {
-        match &mut self.inner {
-            Inner::Cpu { .. } => self.run_cpu(None),
-            Inner::Gpu(p) => p.profile(),
-        }
+        let t = match &mut self.inner {
+            Inner::Cpu { .. } => self.run_cpu(None)?,
+            Inner::Gpu(p) => p.profile()?,
+        };
+        Ok(match &self.origin {
+            None => t,
+            Some(origin) => {
+                let mut out = vec![0.0; self.graph.nodes.len()];
+                for (s, &o) in t.iter().zip(origin) {
+                    out[o] += s;
+                }
+                out
+            }
+        })
     }
 
     /// Read an output (or kept) tensor after a run.

@@ -199,7 +199,7 @@ pub(super) fn record(
                 continue;
             }
             let values = data.as_deref().unwrap_or(&c.data);
-            let bytes = values.len() as u64 * 4;
+            let bytes = t.dtype.bytes(values.len());
             if bytes > max_bind {
                 bail!(
                     "constant '{}' {} is {}, over this adapter's max storage binding size of {}",
@@ -212,7 +212,10 @@ pub(super) fn record(
             let b = BufRef(nv + n_constants);
             n_constants += 1;
             if build {
-                constants.push((gpu.upload(&t.name, values)?, values.len()));
+                constants.push((
+                    gpu.upload_as(&t.name, values, t.dtype)?,
+                    (bytes / 4) as usize,
+                ));
             }
             constant_bytes += bytes;
             uploaded.insert((i.idx(), key), b);
@@ -236,6 +239,7 @@ pub(super) fn record(
                         .ok_or_else(|| err!("node '{}': output has no buffer", n.name))?,
                     shape: g.shape(o).to_vec(),
                     relaid: false,
+                    dtype: g.tensors[o.idx()].dtype,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -248,6 +252,7 @@ pub(super) fn record(
                     buf,
                     shape: g.shape(i).to_vec(),
                     relaid,
+                    dtype: g.tensors[i.idx()].dtype,
                 })
                 .collect(),
             outputs,
@@ -298,9 +303,23 @@ pub fn conv_shapes(
     g: &Graph,
     opts: &CompileOptions,
 ) -> Result<Vec<(String, bool)>> {
+    let lowered = lowered(gpu, g, opts)?;
+    let g = lowered.as_ref().unwrap_or(g);
     let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
     let rec = record(gpu, g, &lt, opts, false)?;
     Ok(distinct_convs(&rec.convs))
+}
+
+/// The f16 lowering of `g` when `opts` asks for f16 on `gpu` (as [`super::Program`]
+/// compiles it), else `None`.
+fn lowered(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<Option<Graph>> {
+    Ok(
+        if gpu.kernels(&opts.kernels)?.precision == crate::gpu::Precision::F16 {
+            Some(super::precision::lower_f16(g)?.graph)
+        } else {
+            None
+        },
+    )
 }
 
 /// The distinct shapes of `convs`, in first-dispatch order.
@@ -361,6 +380,8 @@ pub(super) fn conflicts(
 
 /// The memory plan of `g` on `gpu` without creating any buffer or pipeline.
 pub fn plan_report(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<PlanReport> {
+    let lowered = lowered(gpu, g, opts)?;
+    let g = lowered.as_ref().unwrap_or(g);
     let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
     let rec = record(gpu, g, &lt, opts, false)?;
     let conflicts = conflicts(g, &lt, &rec.pending)?;

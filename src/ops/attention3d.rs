@@ -237,6 +237,14 @@ impl Op for WindowAttention3d {
             bias: Some(io.inputs[2].buf),
             res: None,
             y: qkv,
+            // The projection writes the f32 scratch that the attention kernel reads.
+            types: [
+                io.inputs[0].dtype,
+                io.inputs[1].dtype,
+                io.inputs[2].dtype,
+                crate::graph::DType::F32,
+                crate::graph::DType::F32,
+            ],
         };
         conv::dispatch(enc, &Self::qkv_geo(&g), Act::None, false, &bufs)?;
         let total = g.n * g.nwin() * self.heads;

@@ -40,8 +40,8 @@ fn outer_inner(shape: &[usize], axis: usize) -> (usize, usize) {
 #[allow(clippy::too_many_arguments)]
 fn copy_rows(
     enc: &mut Encoder<'_>,
-    src: crate::graph::BufRef,
-    dst: crate::graph::BufRef,
+    src: &crate::graph::GpuTensor,
+    dst: &crate::graph::GpuTensor,
     outer: usize,
     row: usize,
     src_row: usize,
@@ -58,9 +58,11 @@ fn copy_rows(
         .u(dst_row)
         .u(dst_off);
     enc.dispatch(
-        &Kernel::new("concat.wgsl", "copy_rows"),
+        &Kernel::new("concat.wgsl", "copy_rows")
+            .dtype("XT", src.dtype)
+            .dtype("YT", dst.dtype),
         p.words(),
-        &[src, dst],
+        &[src.buf, dst.buf],
         grid(total.div_ceil(256) as u64)?,
     )
 }
@@ -128,6 +130,15 @@ impl Op for Concat {
         true
     }
 
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(
+        &self,
+        have: &[crate::graph::DType],
+        n_out: usize,
+    ) -> Option<(Vec<crate::graph::DType>, Vec<crate::graph::DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let y = &io.outputs[0];
         let (outer, inner) = outer_inner(&y.shape, self.axis);
@@ -135,7 +146,7 @@ impl Op for Concat {
         let mut off = 0;
         for x in &io.inputs {
             let row = x.shape[self.axis] * inner;
-            copy_rows(enc, x.buf, y.buf, outer, row, row, 0, dst_row, off)?;
+            copy_rows(enc, x, y, outer, row, row, 0, dst_row, off)?;
             off += row;
         }
         Ok(())
@@ -197,6 +208,15 @@ impl Op for Slice {
         true
     }
 
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(
+        &self,
+        have: &[crate::graph::DType],
+        n_out: usize,
+    ) -> Option<(Vec<crate::graph::DType>, Vec<crate::graph::DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let x = &io.inputs[0];
         let (outer, inner) = outer_inner(&x.shape, self.axis);
@@ -204,8 +224,8 @@ impl Op for Slice {
         let row = self.len * inner;
         copy_rows(
             enc,
-            x.buf,
-            io.outputs[0].buf,
+            x,
+            &io.outputs[0],
             outer,
             row,
             src_row,

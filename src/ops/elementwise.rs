@@ -3,7 +3,7 @@
 use super::Act;
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
-use crate::graph::{Encoder, GpuIo, Op};
+use crate::graph::{DType, Encoder, GpuIo, Op};
 use crate::tensor::shape_str;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -30,6 +30,10 @@ impl Op for Unary {
             .zip(&inputs[0].data)
             .for_each(|(y, &x)| *y = a.apply(x));
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let n = io.inputs[0].numel();
         let p = Params::new()
@@ -40,7 +44,9 @@ impl Op for Unary {
             .f(0.0)
             .f(0.0);
         enc.dispatch(
-            &Kernel::new("elementwise.wgsl", "unary"),
+            &Kernel::new("elementwise.wgsl", "unary")
+                .dtype("XT", io.inputs[0].dtype)
+                .dtype("YT", io.outputs[0].dtype),
             p.words(),
             &[io.inputs[0].buf, io.outputs[0].buf],
             grid(n.div_ceil(256) as u64)?,
@@ -125,6 +131,10 @@ impl Op for Binary {
             .zip(inputs[0].data.par_iter().zip(&inputs[1].data))
             .for_each(|(y, (&a, &b))| *y = act.apply(op.apply(a, b)));
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let n = io.inputs[0].numel();
         let p = Params::new()
@@ -135,7 +145,10 @@ impl Op for Binary {
             .f(0.0) // scale, shift: affine's
             .f(0.0);
         enc.dispatch(
-            &Kernel::new("elementwise.wgsl", "binary"),
+            &Kernel::new("elementwise.wgsl", "binary")
+                .dtype("XT", io.inputs[0].dtype)
+                .dtype("YT", io.outputs[0].dtype)
+                .dtype("ZT", io.inputs[1].dtype),
             p.words(),
             &[io.inputs[0].buf, io.outputs[0].buf, io.inputs[1].buf],
             grid(n.div_ceil(256) as u64)?,
@@ -168,6 +181,10 @@ impl Op for Affine {
             .zip(&inputs[0].data)
             .for_each(|(y, &x)| *y = s * x + t);
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let n = io.inputs[0].numel();
         let p = Params::new()
@@ -178,7 +195,9 @@ impl Op for Affine {
             .f(self.scale)
             .f(self.shift);
         enc.dispatch(
-            &Kernel::new("elementwise.wgsl", "affine"),
+            &Kernel::new("elementwise.wgsl", "affine")
+                .dtype("XT", io.inputs[0].dtype)
+                .dtype("YT", io.outputs[0].dtype),
             p.words(),
             &[io.inputs[0].buf, io.outputs[0].buf],
             grid(n.div_ceil(256) as u64)?,

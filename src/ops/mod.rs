@@ -5,6 +5,7 @@
 
 pub mod attention3d;
 pub mod cases;
+pub mod cast;
 pub mod concat;
 pub mod conv;
 pub mod convex;
@@ -19,6 +20,7 @@ pub mod resize;
 pub mod softmax;
 
 pub use attention3d::WindowAttention3d;
+pub use cast::Cast;
 pub use concat::{Concat, Slice};
 pub use conv::{Conv2d, Conv3d, ConvTranspose3d};
 pub use convex::ConvexUp;

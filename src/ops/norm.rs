@@ -15,7 +15,7 @@
 use super::{want_rank, Act};
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
-use crate::graph::{Encoder, GpuIo, Op};
+use crate::graph::{DType, Encoder, GpuIo, Op};
 use crate::tensor::shape_str;
 use crate::{bail, Tensor};
 use rayon::prelude::*;
@@ -120,6 +120,14 @@ impl Op for InstanceNorm {
         vec![2 * planes * chunks, 2 * planes]
     }
 
+    /// f16 programs: the input, residual and output in the precision of the inputs (f16
+    /// when they are); the per-plane statistics (the mean / M2 partials and the final mean
+    /// and 1/std) are reduced and kept in f32 scratch whatever the storage type: a sum of
+    /// squares over up to 76800 values in f16 would overflow and lose all precision.
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let x = &io.inputs[0];
         let s = &x.shape;
@@ -141,7 +149,7 @@ impl Op for InstanceNorm {
             .u(0);
         let (part, stats) = (io.scratch[0], io.scratch[1]);
         enc.dispatch(
-            &Kernel::new("norm.wgsl", "in_stats"),
+            &Kernel::new("norm.wgsl", "in_stats").dtype("XT", x.dtype),
             p.words(),
             &[x.buf, part],
             grid(groups as u64)?,
@@ -152,13 +160,16 @@ impl Op for InstanceNorm {
             &[part, stats],
             grid(planes as u64)?,
         )?;
-        let res = if self.residual {
-            io.inputs[1].buf
+        let (res, rt) = if self.residual {
+            (io.inputs[1].buf, io.inputs[1].dtype)
         } else {
-            enc.dummy()
+            (enc.dummy(), DType::F32)
         };
         enc.dispatch(
-            &Kernel::new("norm.wgsl", "in_apply"),
+            &Kernel::new("norm.wgsl", "in_apply")
+                .dtype("XT", x.dtype)
+                .dtype("RT", rt)
+                .dtype("YT", io.outputs[0].dtype),
             p.words(),
             &[x.buf, stats, res, io.outputs[0].buf],
             grid((planes * hw).div_ceil(256) as u64)?,
@@ -294,6 +305,15 @@ impl Op for BatchNorm {
             });
     }
 
+    /// f16 programs: x and y in the precision of x; the four per-channel parameters f32.
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        (have[0] == DType::F16).then(|| {
+            let mut ins = vec![DType::F32; have.len()];
+            ins[0] = DType::F16;
+            (ins, vec![DType::F16; n_out])
+        })
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let x = &io.inputs[0];
         let total = x.numel();
@@ -312,7 +332,9 @@ impl Op for BatchNorm {
             .u(inner);
         let b: Vec<_> = io.inputs.iter().map(|t| t.buf).collect();
         enc.dispatch(
-            &Kernel::new("norm.wgsl", "bn"),
+            &Kernel::new("norm.wgsl", "bn")
+                .dtype("XT", x.dtype)
+                .dtype("YT", io.outputs[0].dtype),
             p.words(),
             &[b[0], b[1], b[2], b[3], b[4], io.outputs[0].buf],
             grid(total.div_ceil(256) as u64)?,

@@ -94,6 +94,15 @@ impl Op for Permute {
             *y = x[src];
         }
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(
+        &self,
+        have: &[crate::graph::DType],
+        n_out: usize,
+    ) -> Option<(Vec<crate::graph::DType>, Vec<crate::graph::DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let (dims, strides) = self.plan(&io.inputs[0].shape);
         let n = io.outputs[0].numel();
@@ -105,7 +114,9 @@ impl Op for Permute {
             p = p.u(strides.get(k).copied().unwrap_or(0));
         }
         enc.dispatch(
-            &Kernel::new("permute.wgsl", "main"),
+            &Kernel::new("permute.wgsl", "main")
+                .dtype("XT", io.inputs[0].dtype)
+                .dtype("YT", io.outputs[0].dtype),
             p.words(),
             &[io.inputs[0].buf, io.outputs[0].buf],
             grid(n.div_ceil(256) as u64)?,

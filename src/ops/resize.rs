@@ -62,7 +62,9 @@ fn dispatch(enc: &mut Encoder<'_>, io: &GpuIo, entry: &'static str, extra: Param
     let mut p = Params::new().u(total).u(x[2]).u(x[3]).u(y[2]).u(y[3]);
     p.0.extend(extra.0);
     enc.dispatch(
-        &Kernel::new("resize.wgsl", entry),
+        &Kernel::new("resize.wgsl", entry)
+            .dtype("XT", io.inputs[0].dtype)
+            .dtype("YT", io.outputs[0].dtype),
         p.words(),
         &[io.inputs[0].buf, io.outputs[0].buf],
         grid(total.div_ceil(256) as u64)?,
@@ -106,6 +108,15 @@ impl Op for AvgPool2 {
     fn cpu_writes_all(&self) -> bool {
         true
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(
+        &self,
+        have: &[crate::graph::DType],
+        n_out: usize,
+    ) -> Option<(Vec<crate::graph::DType>, Vec<crate::graph::DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         dispatch(enc, io, "avgpool2", no_bilinear())
     }
@@ -142,6 +153,15 @@ impl Op for Upsample2Nearest {
     fn cpu_writes_all(&self) -> bool {
         true
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(
+        &self,
+        have: &[crate::graph::DType],
+        n_out: usize,
+    ) -> Option<(Vec<crate::graph::DType>, Vec<crate::graph::DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         dispatch(enc, io, "nearest2", no_bilinear())
     }
@@ -228,6 +248,15 @@ impl Op for BilinearAC {
                 }
             });
     }
+    /// f16 programs: in the precision of its inputs (f16 only if all are).
+    fn gpu_dtypes(
+        &self,
+        have: &[crate::graph::DType],
+        n_out: usize,
+    ) -> Option<(Vec<crate::graph::DType>, Vec<crate::graph::DType>)> {
+        crate::graph::follow_f16(have, n_out)
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let x = &io.inputs[0].shape;
         let cl = bilinear_order(x[1], x[2], x[3], self.out_h, self.out_w);

@@ -289,3 +289,107 @@ fn dump_observes_the_same_graph() {
         assert!(plain.graph.nodes.iter().all(|n| !n.stage.is_empty()));
     }
 }
+
+/// Mean and max |got - want| (pixels for a disparity).
+fn abs_err(got: &[f32], want: &[f32]) -> (f64, f64) {
+    let (mut sum, mut max) = (0f64, 0f64);
+    for (g, w) in got.iter().zip(want) {
+        let d = (*g as f64 - *w as f64).abs();
+        sum += d;
+        max = max.max(d);
+    }
+    (sum / got.len().max(1) as f64, max)
+}
+
+/// Case 2 on the GPU in f16 (`--precision f16`: f16 storage, f32 accumulation; see
+/// `bicmp::graph::precision`) against the official f32 output. Every stage tensor's drift is
+/// printed (`--nocapture`: the table of benches/README.md "f16 on lavapipe"). Bounds from the
+/// drift measured on lavapipe (benches/README.md): the final disparity within mean |Δ|
+/// F16_MEAN_PX and max |Δ| F16_MAX_PX, the iteration predictions within 2x the final's, and
+/// every intermediate within rel_l2 F16_STAGE_REL_L2 (a loose check that no stage has gone
+/// wrong: an f16 value that overflowed or a cast in the wrong place gives rel_l2 near 1).
+#[test]
+fn case2_f16_gpu_holds_the_measured_drift() {
+    let Some(b) = bicmp::ops::harness::test_gpu() else {
+        return;
+    };
+    let bicmp::graph::Backend::Gpu(g) = &b else {
+        return;
+    };
+    if !g.has_f16() {
+        eprintln!("SKIP: adapter {} has no SHADER_F16", g.info.name);
+        return;
+    }
+    const F16_MEAN_PX: f64 = 1.0;
+    const F16_MAX_PX: f64 = 100.0;
+    const F16_STAGE_REL_L2: f64 = 1.0;
+    let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
+    let w = Weights::seeded();
+    let model = Model::build(
+        &w,
+        80,
+        144,
+        &ModelOptions {
+            predictions: true,
+            dump: true,
+        },
+    )
+    .unwrap();
+    let opts = bicmp::graph::CompileOptions {
+        kernels: bicmp::gpu::KernelPolicy {
+            precision: bicmp::gpu::Precision::F16,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let mut runner = Runner::with_options(&b, model, opts).unwrap();
+    let out = runner.run(&inputs_from(&r)).unwrap();
+    let mut got = out.dump;
+    for (k, p) in out.predictions.iter().enumerate() {
+        got.insert(format!("iter.pred.{k:02}"), p.clone());
+    }
+    got.insert("output.disparity".into(), out.disparity.clone());
+    let mut failures = Vec::new();
+    let mut checked = 0;
+    for (name, want) in &r {
+        if name.starts_with("input.")
+            || name == "stage.fnet_V.fmap16_unused"
+            || NOT_OBSERVABLE.iter().any(|(n, _)| n == name)
+        {
+            continue;
+        }
+        let want = want.to_f32();
+        let Some(t) = got.get(name) else {
+            failures.push(format!("{name}: not produced"));
+            continue;
+        };
+        let d = diff(&t.data, &want.data);
+        let (mean, max) = abs_err(&t.data, &want.data);
+        let ok = if name == "output.disparity" {
+            d.non_finite == 0 && mean <= F16_MEAN_PX && max <= F16_MAX_PX
+        } else if name.starts_with("iter.pred.") {
+            d.non_finite == 0 && mean <= 2.0 * F16_MEAN_PX && max <= 2.0 * F16_MAX_PX
+        } else {
+            d.non_finite == 0 && d.rel_l2 <= F16_STAGE_REL_L2
+        };
+        eprintln!(
+            "f16 | {name:<34} | {:.2e} | {:.2e} | {:.2e} | {mean:.2e} | {}",
+            d.rel_l2,
+            d.max_abs,
+            d.max_abs_ref,
+            if ok { "ok" } else { "FAIL" }
+        );
+        if !ok {
+            failures.push(format!(
+                "{name}: {d}, mean |d| {mean:.3e}, max |d| {max:.3e}"
+            ));
+        }
+        checked += 1;
+    }
+    assert!(checked >= 100, "only {checked} reference tensors compared");
+    assert!(
+        failures.is_empty(),
+        "f16 drift over the measured bounds:\n{}",
+        failures.join("\n")
+    );
+}

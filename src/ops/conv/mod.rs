@@ -32,7 +32,7 @@ pub(crate) use conv3d::geo3;
 use super::Act;
 use crate::error::Result;
 use crate::gpu::{grid, Gpu, Params};
-use crate::graph::{BufRef, Encoder, GpuIo, Op, Prepared};
+use crate::graph::{BufRef, DType, Encoder, GpuIo, Op, Prepared};
 use crate::tensor::shape_str;
 use crate::{bail, Tensor};
 use rayon::prelude::*;
@@ -255,6 +255,12 @@ impl<T: ConvOp> Op for T {
             act: epi.act,
         };
         winograd::conv(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
+    }
+
+    /// f16 programs: every input and the output in f16; the kernels accumulate in f32
+    /// (measured drift: benches/README.md "f16 on lavapipe").
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        crate::graph::all_f16(have.len(), n_out)
     }
 
     /// The weight packed for the GPU kernels ([`pack_weights`]).
@@ -835,6 +841,8 @@ pub(crate) struct ConvBufs {
     pub bias: Option<BufRef>,
     pub res: Option<BufRef>,
     pub y: BufRef,
+    /// Storage types of (x, w, bias, res, y): conv_io.wgsl's XT, WT, BT, RT, YT.
+    pub types: [DType; 5],
 }
 
 impl ConvBufs {
@@ -851,6 +859,21 @@ impl ConvBufs {
             bias: epi.bias.then(|| io.inputs[2].buf),
             res: epi.residual.then(|| io.inputs[2 + epi.bias as usize].buf),
             y: io.outputs[0].buf,
+            types: [
+                io.inputs[0].dtype,
+                io.inputs[1].dtype,
+                if epi.bias {
+                    io.inputs[2].dtype
+                } else {
+                    DType::F32
+                },
+                if epi.residual {
+                    io.inputs[2 + epi.bias as usize].dtype
+                } else {
+                    DType::F32
+                },
+                io.outputs[0].dtype,
+            ],
         })
     }
 }
@@ -902,8 +925,15 @@ pub(crate) fn dispatch(
     let dummy = enc.dummy();
     let mut wg = grid(tiles as u64)?;
     wg[2] = (g.n * if transposed { 8 } else { 1 }) as u32;
+    let [xt, wt, bt, rt, yt] = b.types;
     enc.dispatch(
-        &tile.kernel(transposed),
+        &tile
+            .kernel(transposed)
+            .dtype("XT", xt)
+            .dtype("WT", wt)
+            .dtype("BT", bt)
+            .dtype("RT", rt)
+            .dtype("YT", yt),
         p.words(),
         &[
             b.x,
