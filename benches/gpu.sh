@@ -15,13 +15,14 @@
 #
 # Steps (budget: under 8 minutes on an H100-class GPU at 480x640):
 #   1. bicmp info (the adapter, its subgroup sizes, what --kernels auto picks);
-#   2. golden case 2 (80x144) on the GPU with --kernels portable and --kernels subgroup, and
-#      case 3 (480x640) in f32, each against the official outputs stored in the case file,
-#      within the golden tests' bounds (`bicmp run-tensors --check`);
+#   2. golden case 2 (80x144) on the GPU with --kernels portable and --kernels subgroup, in
+#      f16 (--precision f16, where the adapter has SHADER_F16), and case 3 (480x640) in f32,
+#      each against the official outputs stored in the case file, within the golden tests'
+#      bounds (f16: the measured f16 bounds; `bicmp run-tensors --check`);
 #   3. bicmp tune at --size and at case 2's 144x80 (the cache goes to OUT/tune.json; each
 #      killed after --tune-limit, and then not written), golden case 2 with that cache, and
 #      bicmp bench model at --size in f32 with the class defaults (--no-tune-cache) and with
-#      the cache (JSON);
+#      the cache, and in f16 (JSON);
 #   4. benches/official_forward.py at --size in fp32-strict, tf32 and fp16-autocast (JSON);
 #   5. a table of the medians and their ratios to the official fp32-strict time.
 # Everything is written under --out (default ./gpu-bench-out); the table also to stdout.
@@ -72,11 +73,12 @@ WEIGHTS="$OUTDIR/seeded.safetensors"
 step "seeded weights (the golden cases' weights)"
 "$BICMP" weights seeded --out "$WEIGHTS" 2>&1 | tee -a "$LOG" || exit 1
 
-golden() { # name case kernels [extra run-tensors flags]
-    local name=$1 case=$2 kernels=$3 t0 t1
-    shift 3
+golden() { # name case kernels precision [extra run-tensors flags]
+    local name=$1 case=$2 kernels=$3 precision=$4 t0 t1
+    shift 4
     t0=$(date +%s.%N)
-    if "$BICMP" run-tensors --backend gpu --kernels "$kernels" --precision f32 "$@" \
+    # --check holds f32 runs to the golden bounds, f16 runs to the measured f16 ones.
+    if "$BICMP" run-tensors --backend gpu --kernels "$kernels" --precision "$precision" "$@" \
         --weights "$WEIGHTS" --input "$HERE/tests/data/golden/$case.safetensors.zst" \
         --output "$OUTDIR/$name.safetensors" --check 2>&1 | tee "$OUTDIR/$name.txt" | tee -a "$LOG"; then
         RESULT[$name]="pass"
@@ -88,18 +90,24 @@ golden() { # name case kernels [extra run-tensors flags]
     RESULT[$name]="${RESULT[$name]} ($(awk "BEGIN{printf \"%.1f\", $t1 - $t0}") s)"
 }
 step "golden case 2 (80x144), portable kernels"
-golden case2-portable case2 portable
+golden case2-portable case2 portable f32
 step "golden case 2 (80x144), subgroup kernels"
 # Subgroup kernels usable: auto picks them (software adapters), or a GPU class defaults to the
 # tiled kernels "although it has subgroups" (bicmp info's wording).
 if grep -Eq "kernels auto picks: *(subgroup|portable .*although it has subgroups)" "$OUTDIR/info.txt"; then
-    golden case2-subgroup case2 subgroup
+    golden case2-subgroup case2 subgroup f32
 else
     RESULT[case2-subgroup]="not run (the adapter has no usable subgroups, see info.txt)"
 fi
+step "golden case 2 (80x144), f16, kernels auto"
+if grep -Eq "precision f16: *available" "$OUTDIR/info.txt"; then
+    golden case2-f16 case2 auto f16
+else
+    RESULT[case2-f16]="not run (the adapter has no SHADER_F16, see info.txt)"
+fi
 if [ "$SKIP_CASE3" = 0 ]; then
     step "golden case 3 (480x640), f32, kernels auto"
-    golden case3-f32 case3 auto
+    golden case3-f32 case3 auto f32
 fi
 
 TUNE="$OUTDIR/tune.json"
@@ -116,7 +124,7 @@ if [ "$SKIP_TUNE" = 0 ]; then
         timeout "$TUNE_LIMIT" "$BICMP" tune --size 144x80 --reps 1 --cache "$TUNE" 2>&1 \
             | tee "$OUTDIR/tune-case2.txt" | tee -a "$LOG"
         step "golden case 2 (80x144), kernels auto with the tuning cache"
-        golden case2-tuned case2 auto --tune-cache "$TUNE"
+        golden case2-tuned case2 auto f32 --tune-cache "$TUNE"
     fi
 fi
 
@@ -129,6 +137,13 @@ if [ -f "$TUNE" ]; then
         --tune-cache "$TUNE" --json "$OUTDIR/bicmp-f32.json" 2>&1 | tee -a "$LOG" || STATUS=1
 else
     cp "$OUTDIR/bicmp-f32-defaults.json" "$OUTDIR/bicmp-f32.json"
+fi
+if [ "${RESULT[case2-f16]:-}" != "" ] && [[ "${RESULT[case2-f16]}" != "not run"* ]]; then
+    step "bicmp bench model ${H}x${W}, f16 (f16 storage, f32 accumulation)"
+    TUNE_ARG=(--no-tune-cache)
+    [ -f "$TUNE" ] && TUNE_ARG=(--tune-cache "$TUNE")
+    "$BICMP" bench model --backend gpu --precision f16 --height "$H" --width "$W" --reps "$REPS" \
+        "${TUNE_ARG[@]}" --json "$OUTDIR/bicmp-f16.json" 2>&1 | tee -a "$LOG" || STATUS=1
 fi
 
 if [ "$SKIP_OFFICIAL" = 0 ]; then
@@ -148,9 +163,9 @@ out, device = sys.argv[1], sys.argv[2]
 def load(name):
     p = os.path.join(out, name)
     return json.load(open(p)) if os.path.exists(p) else None
-rows = [("bicmp f32", load("bicmp-f32.json")), ("bicmp f32, class defaults (untuned)", load("bicmp-f32-defaults.json"))]
+rows = [("bicmp f32", load("bicmp-f32.json")), ("bicmp f32, class defaults (untuned)", load("bicmp-f32-defaults.json")), ("bicmp f16", load("bicmp-f16.json"))]
 rows += [(f"official {p}", load(f"official-{p}.json")) for p in ("fp32-strict", "tf32", "fp16-autocast")]
-base = rows[2][1]["median_s"] if rows[2][1] else None
+base = rows[3][1]["median_s"] if rows[3][1] else None
 print(f"GPU: {device}")
 print()
 print("| run | median s | min s | peak memory MiB | vs official fp32-strict |")
@@ -166,6 +181,6 @@ for name, r in rows:
 EOF
 say ""
 say "fidelity (golden bounds, bicmp run-tensors --check):"
-for k in case2-portable case2-subgroup case2-tuned case3-f32; do say "  $k: ${RESULT[$k]:-not run}"; done
+for k in case2-portable case2-subgroup case2-f16 case2-tuned case3-f32; do say "  $k: ${RESULT[$k]:-not run}"; done
 say "outputs in $OUTDIR"
 exit $STATUS

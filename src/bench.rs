@@ -369,6 +369,12 @@ pub fn plan_model(
                 tuning,
                 ..Default::default()
             };
+            // In f16 the plan is that of the lowered graph (its nodes are the steps).
+            let lowered = crate::graph::precision::lowered_for(gpu, g, &opts)?;
+            if let Some(l) = &lowered {
+                println!("  precision f16: {}", l.summary());
+            }
+            let g: &crate::graph::Graph = lowered.as_ref().map_or(g, |l| &l.graph);
             let r = plan_report(gpu, g, &opts)?;
             let convs = crate::graph::record::conv_shapes(gpu, g, &opts)?;
             println!(
@@ -400,7 +406,7 @@ pub fn plan_model(
                 "  {} dispatches per forward pass; weights {} on the device ({} as stored)",
                 r.dispatches,
                 fmt_bytes(r.constant_bytes),
-                fmt_bytes(g.constant_bytes())
+                fmt_bytes(model.graph.constant_bytes())
             );
             // The largest values live at the peak of each block of the network.
             let live = r.live_by_step();

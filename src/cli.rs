@@ -42,8 +42,9 @@ pub struct BackendArg {
     /// has no usable subgroups).
     #[arg(long, default_value = "auto", value_parser = ["auto", "portable", "subgroup"])]
     pub kernels: String,
-    /// Storage precision of the gpu backend: f32, or f16 (needs SHADER_F16; not implemented
-    /// yet).
+    /// Storage precision of the gpu backend: f32, or f16 (activations and weights stored as
+    /// f16, f32 accumulation; needs SHADER_F16, `bicmp info` says whether the adapter has it;
+    /// the cpu backend computes in f32 only).
     #[arg(long, default_value = "f32", value_parser = ["f32", "f16"])]
     pub precision: String,
     /// Convolutions of the cpu backend: winograd (stride-1 3x3, 1x5 and 5x1 layers through
@@ -255,8 +256,9 @@ pub struct RunTensorsArgs {
     pub dump: bool,
     /// Compare the outputs (and with --dump every stage tensor) with the reference tensors of
     /// the same names stored in --input (a golden case of tests/data/golden), within the
-    /// golden tests' bounds ([`golden_bounds`]); out-of-bound tensors fail the command. A
-    /// fidelity check on any device from the binary alone.
+    /// golden tests' bounds ([`golden_bounds`]; with `--precision f16` the measured f16 ones,
+    /// [`golden_bounds_f16`]); out-of-bound tensors fail the command. A fidelity check on any
+    /// device from the binary alone.
     #[arg(long)]
     pub check: bool,
 }
@@ -275,12 +277,33 @@ pub fn golden_bounds(name: &str, max_ref: f64) -> (f64, f64) {
     }
 }
 
+/// The bounds `(rel_l2, max_abs)` of an f16 program (`--precision f16`) against the
+/// official f32 outputs, from the drift measured on golden case 2 on lavapipe (benches/README.md
+/// "f16 on lavapipe": disparity and predictions rel_l2 <= 1.3e-3 and max |Δ| <= 0.046 px,
+/// intermediates rel_l2 <= 8.2e-3 and max_abs <= 7.6e-3 x max(1, max|ref|)), about 2.5x
+/// those: the disparity, predictions and x4 maps 3e-3 / 0.1 px; intermediates 2e-2 / 2e-2 x
+/// max(1, max|ref|).
+pub fn golden_bounds_f16(name: &str, max_ref: f64) -> (f64, f64) {
+    if name == "output.disparity" || name.starts_with("iter.pred.") || name.ends_with(".up4") {
+        (3e-3, 0.1)
+    } else {
+        (2e-2, 2e-2 * max_ref.max(1.0))
+    }
+}
+
 /// `--check`: every produced tensor that `reference` also holds, against it.
 fn check_against(
     reference: &BTreeMap<String, RawTensor>,
     got: &BTreeMap<String, RawTensor>,
     file: &std::path::Path,
+    f16: bool,
 ) -> Result<()> {
+    let bounds = if f16 {
+        golden_bounds_f16
+    } else {
+        golden_bounds
+    };
+    let which = if f16 { "f16 golden" } else { "golden" };
     let (mut n, mut shape_bad, mut bad) = (0, 0, Vec::new());
     let mut worst: Option<(f64, String)> = None;
     for (name, g) in got {
@@ -297,7 +320,7 @@ fn check_against(
             continue;
         }
         let d = crate::tensor::diff(&g.data, &want.data);
-        let (rl, ma) = golden_bounds(name, d.max_abs_ref);
+        let (rl, ma) = bounds(name, d.max_abs_ref);
         n += 1;
         let use_of_bound = (d.rel_l2 / rl).max(d.max_abs / ma);
         if worst.as_ref().is_none_or(|w| use_of_bound > w.0) {
@@ -317,7 +340,7 @@ fn check_against(
     }
     if !bad.is_empty() {
         bail!(
-            "--check against {}: {} of {} tensors out of the golden bounds: {}",
+            "--check against {}: {} of {} tensors out of the {which} bounds: {}",
             file.display(),
             bad.len(),
             n + shape_bad,
@@ -326,7 +349,7 @@ fn check_against(
     }
     let (u, w) = worst.unwrap_or((0.0, String::new()));
     println!(
-        "check: {n} tensors within the golden bounds of {} (closest to its bound, at {:.0}% of it: {w})",
+        "check: {n} tensors within the {which} bounds of {} (closest to its bound, at {:.0}% of it: {w})",
         file.display(),
         100.0 * u
     );
@@ -408,7 +431,8 @@ pub fn run_tensors(a: &RunTensorsArgs) -> Result<()> {
         }
     );
     if a.check {
-        check_against(&map, &tensors, &a.input)?;
+        let f16 = a.backend.policy()?.precision == crate::gpu::Precision::F16;
+        check_against(&map, &tensors, &a.input, f16)?;
     }
     Ok(())
 }

@@ -132,7 +132,7 @@ struct BenchArgs {
     /// GPU kernel family: auto, portable or subgroup (see `bicmp infer --help`).
     #[arg(long, default_value = "auto", value_parser = ["auto", "portable", "subgroup"])]
     kernels: String,
-    /// GPU storage precision: f32 or f16 (not implemented yet).
+    /// GPU storage precision: f32 or f16 (f16 storage, f32 accumulation; needs SHADER_F16).
     #[arg(long, default_value = "f32", value_parser = ["f32", "f16"])]
     precision: String,
     /// Timed repetitions per case (the median is reported); `model` with 0: only one profiled

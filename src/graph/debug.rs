@@ -140,6 +140,27 @@ impl GpuProgram {
             .enumerate()
             .take(self.n_arenas)
         {
+            // An f16 value of odd length alone in its buffer: the unused half of its last
+            // word is part of the guard (it must still hold the sentinel's half).
+            let alone: Vec<usize> = self
+                .tensor_buf
+                .iter()
+                .enumerate()
+                .filter(|(_, tb)| tb.is_some_and(|r| self.views[r.0].buffer == b))
+                .map(|(i, _)| i)
+                .collect();
+            if let [t] = alone[..] {
+                let n = self.tensor_numel[t];
+                if self.tensor_dtype[t] == super::DType::F16 && n % 2 == 1 && w > 0 {
+                    let last = self.gpu.read_u32(buf, w - 1, 1)?[0];
+                    if last >> 16 != SENTINEL >> 16 {
+                        bail!(
+                            "out-of-bounds write: the f16 value {} of {n} elements was written past its end (buffer {b})",
+                            self.tensor_names[t]
+                        );
+                    }
+                }
+            }
             let g = self.gpu.read_u32(buf, w, GUARD_WORDS)?;
             if let Some(k) = g.iter().position(|&v| v != GUARD_PATTERN) {
                 let names: Vec<&str> = self

@@ -239,6 +239,8 @@ pub struct Graph {
     pub outputs: Vec<TensorId>,
     /// The stage tag of the nodes added next ([`Graph::set_stage`]).
     stage: &'static str,
+    /// Already an f16 lowering ([`precision::lower_f16`]): compiled as it is.
+    lowered: bool,
 }
 
 impl Graph {

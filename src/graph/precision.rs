@@ -25,6 +25,41 @@ pub struct Lowered {
 }
 
 impl Lowered {
+    /// What runs in which precision: the op kinds with f16 outputs and those kept in f32
+    /// (node counts), and the casts.
+    pub fn summary(&self) -> String {
+        use std::collections::BTreeMap;
+        let (mut f16, mut f32) = (BTreeMap::new(), BTreeMap::new());
+        let mut casts = 0;
+        for n in &self.graph.nodes {
+            let kind = n.op.kind();
+            if kind == "cast" {
+                casts += 1;
+                continue;
+            }
+            let half = n
+                .outputs
+                .iter()
+                .any(|o| self.graph.tensors[o.idx()].dtype == DType::F16);
+            *(if half { &mut f16 } else { &mut f32 })
+                .entry(kind)
+                .or_insert(0usize) += 1;
+        }
+        let list = |m: &BTreeMap<&str, usize>| {
+            m.iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        format!(
+            "{} nodes in f16 ({}); {} in f32 ({}); {casts} casts",
+            f16.values().sum::<usize>(),
+            list(&f16),
+            f32.values().sum::<usize>(),
+            list(&f32)
+        )
+    }
+
     /// The casts inserted, as (value name, type it was converted to).
     pub fn casts(&self) -> Vec<(String, DType)> {
         self.graph
@@ -37,6 +72,19 @@ impl Lowered {
             })
             .collect()
     }
+}
+
+/// The graph a GPU program compiled with `opts` on `gpu` runs: the f16 lowering of `g` when
+/// `opts` asks for f16 (and `g` is not one already), else `None` (`g` itself).
+pub fn lowered_for(
+    gpu: &crate::gpu::Gpu,
+    g: &Graph,
+    opts: &super::CompileOptions,
+) -> Result<Option<Lowered>> {
+    if g.lowered || gpu.kernels(&opts.kernels)?.precision != crate::gpu::Precision::F16 {
+        return Ok(None);
+    }
+    lower_f16(g).map(Some)
 }
 
 /// The types op `n` reads and writes in an f16 program, given the types of the values so
@@ -93,6 +141,7 @@ pub fn lower_f16(g: &Graph) -> Result<Lowered> {
         nodes: Vec::with_capacity(g.nodes.len()),
         outputs: g.outputs.clone(),
         stage: "",
+        lowered: true,
     };
     let mut origin = Vec::with_capacity(g.nodes.len());
     // (tensor, type) -> the tensor holding it in that type.

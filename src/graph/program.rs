@@ -127,8 +127,7 @@ impl Program {
     pub fn compile(backend: &Backend, graph: Arc<Graph>, opts: CompileOptions) -> Result<Program> {
         let (mut exec, mut origin) = (graph.clone(), None);
         if let Backend::Gpu(gpu) = backend {
-            if gpu.kernels(&opts.kernels)?.precision == crate::gpu::Precision::F16 {
-                let l = super::precision::lower_f16(&graph)?;
+            if let Some(l) = super::precision::lowered_for(gpu, &graph, &opts)? {
                 exec = Arc::new(l.graph);
                 origin = Some(l.origin);
             }

@@ -313,13 +313,7 @@ pub fn conv_shapes(
 /// The f16 lowering of `g` when `opts` asks for f16 on `gpu` (as [`super::Program`]
 /// compiles it), else `None`.
 fn lowered(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<Option<Graph>> {
-    Ok(
-        if gpu.kernels(&opts.kernels)?.precision == crate::gpu::Precision::F16 {
-            Some(super::precision::lower_f16(g)?.graph)
-        } else {
-            None
-        },
-    )
+    Ok(super::precision::lowered_for(gpu, g, opts)?.map(|l| l.graph))
 }
 
 /// The distinct shapes of `convs`, in first-dispatch order.

@@ -25,7 +25,7 @@ use super::want_rank;
 use crate::bail;
 use crate::error::Result;
 use crate::gpu::{Kernel, Params};
-use crate::graph::{Encoder, GpuIo, Op};
+use crate::graph::{DType, Encoder, GpuIo, Op};
 use crate::tensor::shape_str;
 use crate::Tensor;
 use rayon::prelude::*;
@@ -158,6 +158,15 @@ impl Op for GruRh {
             });
     }
 
+    /// f16 programs: the gates `zr` in f16 (a conv's sigmoid) and the output in f16 (the
+    /// next conv's input, which would round it anyway); h and x as stored (the hidden state
+    /// stays f32). The product is f32, rounded once on store.
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        let mut ins = have.to_vec();
+        ins[0] = DType::F16;
+        Some((ins, vec![DType::F16; n_out]))
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let [n, ch, h, w] = zr_geo(&io.inputs[0].shape).map_err(crate::Error)?;
         let p = h * w;
@@ -167,7 +176,13 @@ impl Op for GruRh {
         } else {
             (io.inputs[1].buf, ch, io.inputs[2].buf, c_out - ch, 0)
         };
+        let xt = io.inputs[io.inputs.len() - 1].dtype;
         let (k, p, wg) = plane_grid(enc, "gru_rh", "gru_rh4", n, c_out, p)?;
+        let k = k
+            .dtype("AT", io.inputs[0].dtype)
+            .dtype("BT", io.inputs[1].dtype)
+            .dtype("CT", xt)
+            .dtype("OT", io.outputs[0].dtype);
         let prm = Params::new().u(p).u(ch).u(c_out).u(hc).u(xc).u(xoff);
         enc.dispatch(
             &k,
@@ -258,12 +273,28 @@ impl Op for GruUpdate {
             });
     }
 
+    /// f16 programs: the gates `zr` and the candidate `q` in f16 (conv outputs), the hidden
+    /// state `hx` and the new state h' kept in f32 (it carries 6 iterations of updates: an
+    /// f16 state would add one rounding of 2^-11 per iteration to every value the disparity
+    /// head reads); the update is computed in f32.
+    fn gpu_dtypes(&self, have: &[DType], n_out: usize) -> Option<(Vec<DType>, Vec<DType>)> {
+        Some((
+            vec![DType::F16, have[1], DType::F16],
+            vec![DType::F32; n_out],
+        ))
+    }
+
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let [n, ch, h, w] = zr_geo(&io.inputs[0].shape).map_err(crate::Error)?;
         let p = h * w;
         let chx = io.inputs[1].shape[1];
         let c_out = io.outputs[0].shape[1];
         let (k, p, wg) = plane_grid(enc, "gru_update", "gru_update4", n, c_out, p)?;
+        let k = k
+            .dtype("AT", io.inputs[0].dtype)
+            .dtype("BT", io.inputs[1].dtype)
+            .dtype("CT", io.inputs[2].dtype)
+            .dtype("OT", io.outputs[0].dtype);
         let prm = Params::new().u(p).u(ch).u(c_out).u(chx);
         enc.dispatch(
             &k,

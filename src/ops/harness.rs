@@ -53,6 +53,14 @@ pub struct Case {
 /// Default check bound: float32 sums in different orders land near 1e-6 of max|ref|.
 const DEFAULT_TOL: f64 = 1e-5;
 
+/// The bound of an f16 check ([`check_op_f16`]): the kernels load f16 values exactly, compute
+/// in f32 and round the output once to f16, an error of at most half an f16 ulp, 2^-11 of the
+/// value (<= 2^-11 max|ref|; subnormals are far below), on top of the f32 kernels' own
+/// difference from the CPU (DEFAULT_TOL). Measured on lavapipe over the cases of
+/// `ops::f16_tests`: 2.2e-4 to 4.1e-4 of max|ref| where the output is f16 (the rounding, as
+/// expected), ~1e-7 where it stays f32; exact copies 0.
+pub const F16_TOL: f64 = 1.0 / 2048.0 + DEFAULT_TOL;
+
 impl Case {
     pub fn new(op: impl Op + 'static) -> Case {
         Case {
@@ -150,6 +158,13 @@ impl Case {
     /// The one-node graph of this case with input values drawn from `seed`: the graph, the
     /// values of its graph inputs, and the op's outputs (marked as graph outputs).
     pub fn build(self, seed: u64) -> Result<Built> {
+        self.build_as(seed, false)
+    }
+
+    /// [`Case::build`]; with `f16`, the graph of an f16 check: every graph input goes through
+    /// a `Cast` to f16 before the op and every constant is rounded to f16, so that the CPU
+    /// oracle computes in f32 on exactly the values the GPU stores (see [`F16_TOL`]).
+    pub fn build_as(self, seed: u64, f16: bool) -> Result<Built> {
         let mut rng = Rng::new(seed);
         let mut g = Graph::new();
         let mut values = Vec::new();
@@ -169,11 +184,26 @@ impl Case {
             };
             shapes.push(shape_str(&t.shape));
             if input.constant {
+                let t = if f16 {
+                    Tensor {
+                        data: t.data.iter().map(|&v| super::cast::round_f16(v)).collect(),
+                        shape: t.shape,
+                    }
+                } else {
+                    t
+                };
                 ids.push(g.constant(&format!("in{k}"), t));
             } else {
                 let id = g.input(&format!("in{k}"), &input.shape);
                 values.push((id, t));
-                ids.push(id);
+                ids.push(if f16 {
+                    let to_f16 = super::Cast {
+                        to: crate::graph::DType::F16,
+                    };
+                    g.op1(&format!("in{k}.f16"), to_f16, &[id])?
+                } else {
+                    id
+                });
             }
         }
         let outputs = g.op_boxed("op", self.op, &ids)?;
@@ -322,7 +352,8 @@ pub fn check_case_opts(
         case.op.kind(),
         opts.kernels.family.name()
     );
-    let b = case.build(seed)?;
+    let f16 = opts.kernels.precision == crate::gpu::Precision::F16;
+    let b = case.build_as(seed, f16)?;
     // The oracle: every op's reference path (no Winograd convolutions).
     let oracle = CompileOptions {
         cpu_prepare: false,
@@ -386,6 +417,26 @@ pub fn check_op_with(case: Case, tol: f64, policy: KernelPolicy) -> Vec<Diff> {
             std::panic::resume_unwind(e)
         }
     }
+}
+
+/// An f16 check: the op in an f16 GPU program (`--precision f16`) on f16 inputs and weights
+/// against the CPU's f32 result on the same (rounded) values, within [`F16_TOL`]; whether
+/// the op runs in f16 or the compiler casts around it (see [`crate::graph::precision`]).
+pub fn check_op_f16(case: Case, family: crate::gpu::KernelFamily) -> Vec<Diff> {
+    if let Some(Backend::Gpu(g)) = test_gpu() {
+        if !g.has_f16() {
+            eprintln!("SKIP f16 test: adapter {} has no SHADER_F16", g.info.name);
+            return Vec::new();
+        }
+    }
+    check_op_with(
+        case,
+        F16_TOL,
+        KernelPolicy {
+            family,
+            precision: crate::gpu::Precision::F16,
+        },
+    )
 }
 
 pub fn check_op_seeded(case: Case, tol: f64, seed: u64, policy: KernelPolicy) -> Vec<Diff> {

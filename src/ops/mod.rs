@@ -10,6 +10,8 @@ pub mod concat;
 pub mod conv;
 pub mod convex;
 pub mod elementwise;
+#[cfg(test)]
+mod f16_tests;
 pub mod gru;
 pub mod gwc;
 pub mod harness;

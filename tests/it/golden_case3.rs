@@ -35,7 +35,10 @@ fn sha_f32(t: &[f32]) -> String {
 
 /// Case 3 on `backend`; `cpu_prepare: false`: the CPU backend's reference path (direct
 /// convolutions), whose disparity is the recorded one byte for byte.
-fn case3(backend: Backend, cpu_prepare: bool, digest_key: Option<&str>) {
+/// Case 3 through the pipeline on `backend` compiled with `compile`: the final disparity,
+/// the reference and the seconds it took; the event representations are checked against
+/// their recorded digests.
+fn case3_run(backend: &Backend, compile: bicmp::graph::CompileOptions) -> (Vec<f32>, Tensor, f64) {
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(data("case1/expected.json")).unwrap())
             .unwrap();
@@ -68,7 +71,7 @@ fn case3(backend: Backend, cpu_prepare: bool, digest_key: Option<&str>) {
         rectify_map: Some(common::case1_map_formula()),
     };
     let mut cfg = PipelineConfig::new(backend.clone(), Arc::new(Weights::seeded()));
-    cfg.compile.cpu_prepare = cpu_prepare;
+    cfg.compile = compile;
     cfg.readback = Readback {
         warped_frame: false,
         inputs: true,
@@ -96,13 +99,19 @@ fn case3(backend: Backend, cpu_prepare: bool, digest_key: Option<&str>) {
         sha_f32(&inputs.event_voxel.data),
         expected["event_voxel_sha256"].as_str().unwrap()
     );
-    let got = &p.disparity;
+    (p.disparity.clone(), want, t.elapsed().as_secs_f64())
+}
+
+fn case3(backend: Backend, cpu_prepare: bool, digest_key: Option<&str>) {
+    let mut compile = PipelineConfig::new(backend.clone(), Arc::new(Weights::seeded())).compile;
+    compile.cpu_prepare = cpu_prepare;
+    let (got, want, secs) = case3_run(&backend, compile);
+    let got = &got;
     let d = diff(got, &want.data);
     eprintln!(
-        "case 3 on {}{}: {d} ({:.1} s)",
+        "case 3 on {}{}: {d} ({secs:.1} s)",
         backend.describe(),
         if cpu_prepare { "" } else { ", direct" },
-        t.elapsed().as_secs_f64()
     );
     assert_eq!(got.len(), 480 * 640);
     assert!(
@@ -151,4 +160,35 @@ fn case3_final_disparity_gpu() {
     // The digest is lavapipe's (other devices round differently: the bounds hold them).
     let apply = pipeline_ref::gpu_digests_apply(&b);
     case3(b, true, apply.then_some("lavapipe_disparity_sha256"));
+}
+
+/// Case 3 in f16 on the GPU (`--precision f16`), measured once for the drift table of
+/// benches/README.md ("f16 on lavapipe"): the final disparity's mean and max |Δ| in pixels
+/// against the official f32 output, held to the aims (mean 0.05 px, max 1 px). Not in
+/// CI: a 480x640 lavapipe run of ~10 minutes.
+#[test]
+#[ignore = "a 480x640 lavapipe run of ~10 min; measured once for benches/README.md"]
+fn case3_f16_drift_gpu() {
+    let Some(b) = bicmp::ops::harness::test_gpu() else {
+        return;
+    };
+    let mut compile = PipelineConfig::new(b.clone(), Arc::new(Weights::seeded())).compile;
+    compile.kernels.precision = bicmp::gpu::Precision::F16;
+    let (got, want, secs) = case3_run(&b, compile);
+    let d = diff(&got, &want.data);
+    let (mut sum, mut max) = (0f64, 0f64);
+    for (g, w) in got.iter().zip(&want.data) {
+        let e = (*g as f64 - *w as f64).abs();
+        sum += e;
+        max = max.max(e);
+    }
+    let mean = sum / got.len() as f64;
+    eprintln!(
+        "case 3 f16 on {}: {d}, mean |d| {mean:.4} px, max |d| {max:.4} px ({secs:.1} s)",
+        b.describe()
+    );
+    assert!(
+        d.non_finite == 0 && mean <= 0.05 && max <= 1.0,
+        "case 3 f16: mean |d| {mean:.4} px, max |d| {max:.4} px (aims 0.05, 1)"
+    );
 }

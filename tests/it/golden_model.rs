@@ -304,9 +304,8 @@ fn abs_err(got: &[f32], want: &[f32]) -> (f64, f64) {
 /// Case 2 on the GPU in f16 (`--precision f16`: f16 storage, f32 accumulation; see
 /// `bicmp::graph::precision`) against the official f32 output. Every stage tensor's drift is
 /// printed (`--nocapture`: the table of benches/README.md "f16 on lavapipe"). Bounds from the
-/// drift measured on lavapipe (benches/README.md): the final disparity within mean |Δ|
-/// F16_MEAN_PX and max |Δ| F16_MAX_PX, the iteration predictions within 2x the final's, and
-/// every intermediate within rel_l2 F16_STAGE_REL_L2 (a loose check that no stage has gone
+/// drift measured on lavapipe (benches/README.md): the final disparity and the iteration
+/// predictions within mean |Δ| F16_MEAN_PX and max |Δ| F16_MAX_PX, and every intermediate within rel_l2 F16_STAGE_REL_L2 (a loose check that no stage has gone
 /// wrong: an f16 value that overflowed or a cast in the wrong place gives rel_l2 near 1).
 #[test]
 fn case2_f16_gpu_holds_the_measured_drift() {
@@ -320,9 +319,13 @@ fn case2_f16_gpu_holds_the_measured_drift() {
         eprintln!("SKIP: adapter {} has no SHADER_F16", g.info.name);
         return;
     }
-    const F16_MEAN_PX: f64 = 1.0;
-    const F16_MAX_PX: f64 = 100.0;
-    const F16_STAGE_REL_L2: f64 = 1.0;
+    // Measured on lavapipe (benches/README.md "f16 on lavapipe"): final disparity mean |Δ|
+    // 0.0092 px, max |Δ| 0.039 px; predictions up to 0.011 / 0.046 px; intermediates rel_l2
+    // up to 8.2e-3. Bounds: about 2.5x those (other adapters round and order the f32 sums
+    // differently).
+    const F16_MEAN_PX: f64 = 0.025;
+    const F16_MAX_PX: f64 = 0.1;
+    const F16_STAGE_REL_L2: f64 = 2e-2;
     let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
     let w = Weights::seeded();
     let model = Model::build(
@@ -368,7 +371,7 @@ fn case2_f16_gpu_holds_the_measured_drift() {
         let ok = if name == "output.disparity" {
             d.non_finite == 0 && mean <= F16_MEAN_PX && max <= F16_MAX_PX
         } else if name.starts_with("iter.pred.") {
-            d.non_finite == 0 && mean <= 2.0 * F16_MEAN_PX && max <= 2.0 * F16_MAX_PX
+            d.non_finite == 0 && mean <= F16_MEAN_PX && max <= F16_MAX_PX
         } else {
             d.non_finite == 0 && d.rel_l2 <= F16_STAGE_REL_L2
         };
