@@ -5,10 +5,13 @@
 
 pub mod attention3d;
 pub mod cases;
+pub mod cast;
 pub mod concat;
 pub mod conv;
 pub mod convex;
 pub mod elementwise;
+#[cfg(test)]
+mod f16_tests;
 pub mod gru;
 pub mod gwc;
 pub mod harness;
@@ -20,6 +23,7 @@ pub mod simd;
 pub mod softmax;
 
 pub use attention3d::WindowAttention3d;
+pub use cast::Cast;
 pub use concat::{Concat, Slice};
 pub use conv::{Conv2d, Conv3d, ConvTranspose3d};
 pub use convex::ConvexUp;
