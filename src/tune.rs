@@ -10,8 +10,8 @@
 //!
 //! The table is saved as JSON ([`TuneTable::save`], atomically) keyed by the adapter (name,
 //! vendor and device ids, backend), its driver and driver info, and the bicmp version
-//! ([`TuneKey`]). [`load_for`] reads it back for the present adapter: a file that is absent,
-//! unreadable, corrupt, made by another bicmp version (stale) or for another adapter or
+//! and a hash of the convolution shaders' sources ([`TuneKey`]). [`load_for`] reads it back for the present adapter: a file that is absent,
+//! unreadable, corrupt, made by another bicmp version or other kernel sources (stale) or for another adapter or
 //! driver (foreign) gives no table and says why in one line, never an error. Compilation
 //! uses a table through `CompileOptions::tuning`, never through global state; the CLI loads
 //! it at the edge (`--tune-cache FILE`, `BICMP_TUNE_CACHE`, `--no-tune-cache`).
@@ -41,6 +41,25 @@ pub struct TuneKey {
     pub driver: String,
     pub driver_info: String,
     pub bicmp: String,
+    /// A hash of the convolution shaders' sources as this build compiles them
+    /// ([`kernels_hash`]): a development build whose kernels changed (or a `BICMP_SHADER_DIR`
+    /// with other sources) must not reuse timings of other code under the same version.
+    pub kernels: String,
+}
+
+/// The shader files whose code the tuned configurations select among.
+const TUNED_SHADERS: &[&str] = &["common.wgsl", "conv_io.wgsl", "conv.wgsl", "conv_sg.wgsl"];
+
+/// FNV-1a (64 bits, hex) over the convolution family's sources, as compiled by this process.
+pub fn kernels_hash() -> String {
+    let mut text = String::new();
+    for name in TUNED_SHADERS {
+        text.push_str(name);
+        text.push('\0');
+        text.push_str(crate::gpu::shaders::source(name).unwrap_or(""));
+        text.push('\0');
+    }
+    format!("{:016x}", crate::weights::seeded::fnv1a64(&text))
 }
 
 impl TuneKey {
@@ -55,6 +74,7 @@ impl TuneKey {
             driver: i.driver.clone(),
             driver_info: i.driver_info.clone(),
             bicmp: env!("CARGO_PKG_VERSION").to_string(),
+            kernels: kernels_hash(),
         }
     }
 
@@ -71,6 +91,17 @@ impl TuneKey {
             return Some(format!(
                 "stale: made by bicmp {}, this is bicmp {}",
                 self.bicmp, present.bicmp
+            ));
+        }
+        if self.kernels != present.kernels {
+            return Some(format!(
+                "stale: timed with other convolution kernels (sources {}, these are {})",
+                if self.kernels.is_empty() {
+                    "unrecorded"
+                } else {
+                    &self.kernels
+                },
+                present.kernels
             ));
         }
         let same_adapter = self.adapter == present.adapter
@@ -165,6 +196,7 @@ impl TuneTable {
         let v = serde_json::json!({
             "format": FORMAT,
             "bicmp": k.bicmp,
+            "kernels": k.kernels,
             "adapter": {
                 "name": k.adapter,
                 "vendor": k.vendor,
@@ -208,6 +240,12 @@ impl TuneTable {
             driver: s(a, "driver")?,
             driver_info: s(a, "driver_info")?,
             bicmp: s(&v, "bicmp")?,
+            // Absent in caches written before the hash was recorded: stale, not corrupt.
+            kernels: v
+                .get("kernels")
+                .and_then(|x| x.as_str())
+                .unwrap_or("")
+                .to_string(),
         };
         let mut t = TuneTable::new(key, s(&v, "size")?);
         let list = v

@@ -172,6 +172,13 @@ fn corrupt_stale_foreign_or_unreadable_caches_are_ignored_with_a_notice() {
         driver_info: "another driver".into(),
         ..key.clone()
     });
+    let kernels = table(TuneKey {
+        kernels: "0123456789abcdef".into(),
+        ..key.clone()
+    });
+    // Written before the kernels' hash was recorded: stale too.
+    let unhashed = good.replace(&format!("\"kernels\": \"{}\",", key.kernels), "");
+    assert_ne!(unhashed, good);
     let bad_config = good.replace("tiled tm1 tn64 rq2 cq1 bk8 w4", "tiled tm1 tn64 rq2");
     let bad_shape = good.replace(SHAPE, "conv n1 ci256");
     let cases: Vec<(&str, Vec<u8>, &str)> = vec![
@@ -208,6 +215,16 @@ fn corrupt_stale_foreign_or_unreadable_caches_are_ignored_with_a_notice() {
             "(foreign: measured on Some Other GPU",
         ),
         ("driver.json", driver.into_bytes(), "(foreign: measured on"),
+        (
+            "kernels.json",
+            kernels.into_bytes(),
+            "(stale: timed with other convolution kernels (sources 0123456789abcdef, these are",
+        ),
+        (
+            "unhashed.json",
+            unhashed.into_bytes(),
+            "(stale: timed with other convolution kernels (sources unrecorded",
+        ),
     ];
     for (name, bytes, want) in &cases {
         let p = d.join(name);
