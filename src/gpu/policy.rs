@@ -277,11 +277,8 @@ impl Gpu {
     /// one-line error naming the adapter.
     pub fn kernels(&self, p: &KernelPolicy) -> Result<Kernels> {
         if p.precision == Precision::F16 {
-            if !self.has_f16() {
-                bail!(
-                    "--precision f16: adapter {} has no SHADER_F16 (use --precision f32)",
-                    self.info.name
-                );
+            if let Some(e) = f16_refusal(self.features, &self.info.name) {
+                bail!("{e}");
             }
         }
         let subgroup_lanes = match p.family {
@@ -341,6 +338,13 @@ impl Gpu {
     }
 }
 
+/// The one-line refusal of `--precision f16` on the adapter `name` with `features`, or `None`
+/// where it has `SHADER_F16`.
+pub(crate) fn f16_refusal(features: wgpu::Features, name: &str) -> Option<String> {
+    (!features.contains(wgpu::Features::SHADER_F16))
+        .then(|| format!("--precision f16: adapter {name} has no SHADER_F16 (use --precision f32)"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -398,6 +402,20 @@ mod tests {
         );
         assert!(AdapterClass::Software.auto_subgroup());
         assert!(!AdapterClass::DiscreteNvidia.auto_subgroup());
+    }
+
+    /// `--precision f16` on an adapter without SHADER_F16 (no test adapter lacks it: lavapipe
+    /// and every current discrete GPU have it) is one line naming the adapter; with it, none.
+    #[test]
+    fn f16_is_refused_on_one_line_without_shader_f16() {
+        let e = f16_refusal(wgpu::Features::empty(), "Some GPU (driver 1.0)").unwrap();
+        assert_eq!(
+            e,
+            "--precision f16: adapter Some GPU (driver 1.0) has no SHADER_F16 (use --precision f32)"
+        );
+        let others = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
+        assert!(f16_refusal(others, "x").is_some());
+        assert!(f16_refusal(others | wgpu::Features::SHADER_F16, "x").is_none());
     }
 
     /// On the test adapter: auto resolves as `auto_family` says, an explicit family the

@@ -378,11 +378,19 @@ fn kernel_policy_bad_inputs() {
         e.contains("--precision f16 applies to the gpu backend"),
         "{e}"
     );
-    let e = rt(&["--backend", "gpu", "--precision", "f16"], &[]);
-    assert!(
-        e.contains("--precision f16: not implemented yet") || e.contains("has no SHADER_F16"),
-        "{e}"
-    );
+    // f16 on the GPU: refused on one line where the adapter lacks SHADER_F16 (the message
+    // itself: `gpu::policy` tests); lavapipe has it, and case 2 runs in f16 in golden_model.
+    let (code, info, err) = bicmp_env(&["info"], &[]);
+    assert_eq!(code, 0, "{err}");
+    if info.contains("--precision f16:            no SHADER_F16") {
+        let e = rt(&["--backend", "gpu", "--precision", "f16"], &[]);
+        assert!(e.contains("has no SHADER_F16"), "{e}");
+    } else {
+        assert!(
+            info.contains("--precision f16:            available (SHADER_F16"),
+            "{info}"
+        );
+    }
     let narrow = [("LP_NATIVE_VECTOR_WIDTH", "64")];
     let e = rt(&["--backend", "gpu", "--kernels", "subgroup"], &narrow);
     assert!(

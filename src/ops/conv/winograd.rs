@@ -25,10 +25,12 @@
 //! The policy ([`choose`]) is fixed from measurements on the 2-vCPU AMD EPYC development
 //! machine (`benches/README.md`, "Winograd convolutions"; `speed::print_speed` and
 //! `drift::print_drift` here, golden case 2 per stage):
-//! - stride-1 3x3 layers with Cin and Cout >= [`MIN_CHANNELS_3X3`] (64) take `F(2x2,3x3)`:
-//!   1.0-2.3x faster than direct at the network's shapes, its error no larger than direct's;
-//!   narrower ones keep the direct path (32 -> 32 at 480x640: 0.97x, 16 -> 16: 0.77x, bound
-//!   by the transforms, not the multiplies);
+//! - stride-1 3x3 layers with Cin and Cout >= [`MIN_CHANNELS_3X3`] (32) take `F(2x2,3x3)`:
+//!   1.0-2.3x faster than direct at the network's shapes, its error no larger than direct's.
+//!   The 32-63-channel full-resolution layers pay only with blocks of at most [`MAX_TILES`]
+//!   tiles (32 -> 32 at 480x640: 0.5-0.9x direct's speed with the 1024 tiles [`BLOCK_VALUES`]
+//!   would give, 1.2-1.3x with 256) and the AVX2 transforms; narrower ones keep the direct
+//!   path (16 -> 16: 0.77x, bound by the transforms, not the multiplies);
 //! - `F(4x4,3x3)` (1.2-1.4x faster again) only on the layers that allow it
 //!   (`Conv2d::f4x4`, set by the model on the update blocks' convolutions): there its drift
 //!   is that of F(2x2) (case 2: the iterations' worst tensor 3.76e-6 either way, the
@@ -39,10 +41,9 @@
 //! - everything else (strided, 7x7, 1x1, 3-D) keeps the direct path.
 //!
 //! The transforms and the epilogue run compiled for AVX2 + FMA where the CPU has both
-//! ([`simd::with`], chosen at run time; the same bits as the baseline x86-64 code). Measured
-//! with it, the narrow full-resolution layers still do not pay (`benches/README.md`): their
-//! transforms are bound by memory traffic (the 4x / 2.25x larger transformed tiles written
-//! and read again), not by the vector width.
+//! ([`simd::with`], chosen at run time; the same bits as the baseline x86-64 code). The
+//! 16-channel layers still do not pay with it: their transforms are bound by memory traffic
+//! (the 4x / 2.25x larger transformed tiles written and read again), not by the vector width.
 //!
 //! `CompileOptions::cpu_prepare = false` (`--cpu-conv direct` on the CLI) turns the whole
 //! thing off: every convolution then runs the direct path, bit for bit as before.
