@@ -164,7 +164,7 @@ fn case3_final_disparity_gpu() {
 
 /// Case 3 in f16 on the GPU (`--precision f16`), measured once for the drift table of
 /// benches/README.md ("f16 on lavapipe"): the final disparity's mean and max |Δ| in pixels
-/// against the official f32 output, held to the aims (mean 0.05 px, max 1 px). Not in
+/// against the official f32 output, held to about 2.5x the drift measured on lavapipe. Not in
 /// CI: a 480x640 lavapipe run of ~10 minutes.
 #[test]
 #[ignore = "a 480x640 lavapipe run of ~10 min; measured once for benches/README.md"]
@@ -187,8 +187,10 @@ fn case3_f16_drift_gpu() {
         "case 3 f16 on {}: {d}, mean |d| {mean:.4} px, max |d| {max:.4} px ({secs:.1} s)",
         b.describe()
     );
+    // Measured on lavapipe (benches/README.md "f16 on lavapipe"): mean |Δ| 0.0137 px, max
+    // |Δ| 0.078 px. Bounds: about 2.5x those, as for case 2 (the aims are 0.05, 1).
     assert!(
-        d.non_finite == 0 && mean <= 0.05 && max <= 1.0,
-        "case 3 f16: mean |d| {mean:.4} px, max |d| {max:.4} px (aims 0.05, 1)"
+        d.non_finite == 0 && mean <= 0.035 && max <= 0.2,
+        "case 3 f16: mean |d| {mean:.4} px, max |d| {max:.4} px (bounds 0.035, 0.2)"
     );
 }
