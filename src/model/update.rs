@@ -95,7 +95,13 @@ impl UpdateBlock {
             scale(&*n.weight(&m2, "bias")?),
         );
         let mask2 = n
-            .layer(&p.key("mask.2x0.25"), w, Some(b.into()), &Conv::new(), false)?
+            .layer(
+                &p.key("mask.2x0.25"),
+                w,
+                Some(b.into()),
+                &Conv::new(),
+                false,
+            )?
             .allow_f4x4();
         let [zr0, zr1]: [Layer; 2] = zr.try_into().ok().expect("two GRU passes");
         let [q0, q1]: [Layer; 2] = q.try_into().ok().expect("two GRU passes");
