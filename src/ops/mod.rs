@@ -96,13 +96,17 @@ impl Act {
                 // x * tanh(softplus(x)) with one exp: tanh(ln(1 + e)) = n / (n + 2),
                 // n = e (e + 2), e = exp(x); softplus(x) = x above the threshold 20, where
                 // tanh(x) rounds to 1 in f32.
-                if x > 20.0 {
-                    return x;
-                }
+                // Branch-free (both sides computed, one selected) so that a loop of it
+                // vectorises: `exp_f64` is plain arithmetic, not a libm call.
                 let xd = x as f64;
-                let e = xd.exp();
+                let e = exp_f64(xd.min(20.0));
                 let n = e * (e + 2.0);
-                (xd * (n / (n + 2.0))) as f32
+                let m = (xd * (n / (n + 2.0))) as f32;
+                if x > 20.0 {
+                    x
+                } else {
+                    m
+                }
             }
             Act::Tanh => (x as f64).tanh() as f32,
             Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
@@ -120,9 +124,57 @@ impl Act {
                 let x = *v;
                 *v = if x >= 0.0 { x } else { x * a };
             }),
+            Act::Mish => y.iter_mut().for_each(|v| *v = Act::Mish.apply(*v)),
             _ => y.iter_mut().for_each(|v| *v = self.apply(*v)),
         }
     }
+}
+
+/// `e^x` in f64 with plain arithmetic (no libm call, no branch: it vectorises), within 2 f64
+/// ulps of the correctly rounded value for `x` in [-708, 709] (test `exp_f64_is_exp`);
+/// below that it gives a tiny positive value instead of 0 or a subnormal, above it a large
+/// finite one instead of infinity (its callers clamp the argument first).
+///
+/// `x = k ln 2 + r`, `|r| <= ln 2 / 2` (Cody-Waite: `ln 2` in two parts, so `r` is exact to
+/// f64 rounding), `e^r` by its Taylor polynomial of degree 13 (truncation below 1e-17
+/// relative), times `2^k` made from its exponent bits.
+#[inline(always)]
+pub fn exp_f64(x: f64) -> f64 {
+    const LOG2E: f64 = std::f64::consts::LOG2_E;
+    // ln 2 = LN2_HI + LN2_LO, LN2_HI with its low 20 bits zero (k * LN2_HI is exact)
+    const LN2_HI: f64 = 6.931_471_803_691_238_2e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // 1.5 * 2^52: adding it rounds to an integer (nearest, ties to even), in the low bits
+    const SHIFTER: f64 = 6_755_399_441_055_744.0;
+    let x = x.clamp(-708.0, 709.0);
+    let t = x * LOG2E + SHIFTER;
+    let k = t - SHIFTER;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    // Horner, 1/13! .. 1/1!, 1
+    const C: [f64; 14] = [
+        1.0 / 6_227_020_800.0,
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ];
+    let mut p = C[0];
+    for &c in &C[1..] {
+        p = p * r + c;
+    }
+    // 2^k: k in [-1022, 1023] after the clamp, a normal f64
+    let ki = (t.to_bits() as i64).wrapping_sub(SHIFTER.to_bits() as i64);
+    let scale = f64::from_bits(((ki + 1023) as u64) << 52);
+    p * scale
 }
 
 /// Small deterministic generator (splitmix64) for test inputs and benchmarks.
@@ -169,4 +221,73 @@ pub fn want_rank(what: &str, shape: &[usize], rank: usize) -> Result<(), String>
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod act_tests {
+    use super::*;
+
+    /// `exp_f64` against libm's `exp` over the clamped range, within 2 f64 ulps (relative
+    /// 4.5e-16): random arguments in [-708, 709], the ends, and the range Mish uses.
+    #[test]
+    fn exp_f64_is_exp() {
+        let mut rng = Rng::new(17);
+        let mut xs: Vec<f64> = (0..200_000)
+            .map(|_| rng.uniform() as f64 * 1417.0 - 708.0)
+            .collect();
+        xs.extend((0..200_000).map(|_| rng.sym(30.0) as f64));
+        xs.extend([-708.0, 709.0, 0.0, -0.0, 1e-300, -1e-300, 0.5, -0.5]);
+        let mut worst = 0f64;
+        for x in xs {
+            let (got, want) = (exp_f64(x), x.exp());
+            let rel = ((got - want) / want).abs();
+            worst = worst.max(rel);
+            assert!(
+                rel <= 4.5e-16,
+                "exp({x:e}): {got:e} vs {want:e} (rel {rel:.2e})"
+            );
+        }
+        eprintln!("exp_f64: worst relative error {worst:.2e}");
+        // the clamp: finite, positive, monotone at the ends
+        assert!(exp_f64(-1e6) > 0.0 && exp_f64(-1e6) <= exp_f64(-708.0));
+        assert!(exp_f64(1e6).is_finite());
+    }
+
+    /// Mish with `exp_f64` against the f64 formula `x tanh(ln_1p(e^x))` rounded to
+    /// f32: within one f32 ulp everywhere (the same value but where the f64 result lies
+    /// within ~1e-15 of an f32 rounding boundary), on random f32 inputs in [-60, 60], values
+    /// near the threshold 20, tiny and huge ones, and through `apply_slice` the same bits as
+    /// `apply`.
+    #[test]
+    fn mish_matches_the_f64_formula() {
+        let mut rng = Rng::new(23);
+        let mut xs: Vec<f32> = (0..400_000).map(|_| rng.sym(60.0)).collect();
+        xs.extend([
+            0.0, -0.0, 19.999, 20.0, 20.001, -20.0, 1e-30, -1e-30, 1e30, -1e30, -800.0, 800.0,
+        ]);
+        let mut differ = 0usize;
+        for &x in &xs {
+            let got = Act::Mish.apply(x);
+            let xd = x as f64;
+            let want = if x > 20.0 {
+                x
+            } else {
+                (xd * xd.exp().ln_1p().tanh()) as f32
+            };
+            if got.to_bits() != want.to_bits() {
+                differ += 1;
+                let ulp = (want.abs().max(f32::MIN_POSITIVE) * f32::EPSILON) as f64;
+                assert!(
+                    ((got - want) as f64).abs() <= ulp,
+                    "mish({x:e}) = {got:e}, f64 formula {want:e}"
+                );
+            }
+        }
+        assert!(differ * 1000 < xs.len(), "{differ} of {} differ", xs.len());
+        let mut y = xs.clone();
+        Act::Mish.apply_slice(&mut y);
+        for (x, v) in xs.iter().zip(&y) {
+            assert_eq!(v.to_bits(), Act::Mish.apply(*x).to_bits(), "{x:e}");
+        }
+    }
 }

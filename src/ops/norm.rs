@@ -184,6 +184,8 @@ impl InstanceNorm {
                             Act::LeakyRelu(a) => {
                                 apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
                             }
+                            // a constant activation: its match folds and the loop vectorises
+                            Act::Mish => apply_plane(y, xp, rp, st, |v| Act::Mish.apply(v)),
                             _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
                         }
                     },

@@ -3,8 +3,9 @@
 //! The crate compiles for the target's baseline (x86-64: SSE2, 4 f32 lanes); the `gemm` crate
 //! dispatches its own kernels. The loops around the GEMMs (the Winograd transforms and
 //! epilogue, instance norm, the convolution epilogue, the activations) run through [`with`],
-//! which calls them compiled for AVX2 + FMA (8 f32 lanes) when the CPU has both
-//! (`is_x86_feature_detected!`, checked once), and as compiled otherwise.
+//! which calls them compiled for AVX-512 (F, VL, BW, DQ: 16 f32 lanes) where the CPU has it,
+//! else for AVX2 + FMA (8 f32 lanes) when the CPU has both (`is_x86_feature_detected!`,
+//! checked once), and as compiled otherwise.
 //!
 //! **Same bits on both paths.** The two paths run the same Rust code: only the vector width
 //! the compiler may use differs. Rust never contracts `a * b + c` into a fused multiply-add
@@ -21,6 +22,8 @@ pub enum Isa {
     Baseline,
     /// AVX2 and FMA (x86 / x86-64 CPUs that have both).
     Avx2Fma,
+    /// AVX-512 F, VL, BW and DQ besides AVX2 and FMA (x86 / x86-64 CPUs that have them all).
+    Avx512,
 }
 
 impl Isa {
@@ -31,10 +34,15 @@ impl Isa {
             use std::sync::OnceLock;
             static ISA: OnceLock<Isa> = OnceLock::new();
             *ISA.get_or_init(|| {
-                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                    Isa::Avx2Fma
-                } else {
-                    Isa::Baseline
+                let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+                let avx512 = is_x86_feature_detected!("avx512f")
+                    && is_x86_feature_detected!("avx512vl")
+                    && is_x86_feature_detected!("avx512bw")
+                    && is_x86_feature_detected!("avx512dq");
+                match (avx2, avx512) {
+                    (true, true) => Isa::Avx512,
+                    (true, false) => Isa::Avx2Fma,
+                    _ => Isa::Baseline,
                 }
             })
         }
@@ -46,11 +54,11 @@ impl Isa {
 
     /// Every path this CPU runs, the baseline first (for tests that run both).
     pub fn available() -> Vec<Isa> {
-        let mut v = vec![Isa::Baseline];
-        if Isa::detected() != Isa::Baseline {
-            v.push(Isa::detected());
+        match Isa::detected() {
+            Isa::Baseline => vec![Isa::Baseline],
+            Isa::Avx2Fma => vec![Isa::Baseline, Isa::Avx2Fma],
+            Isa::Avx512 => vec![Isa::Baseline, Isa::Avx2Fma, Isa::Avx512],
         }
-        v
     }
 }
 
@@ -65,10 +73,15 @@ impl Isa {
 /// own, without the features).
 #[inline(always)]
 pub fn with<R>(isa: Isa, f: impl FnOnce() -> R) -> R {
-    match isa {
+    match (isa, Isa::detected()) {
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        Isa::Avx2Fma if Isa::detected() == Isa::Avx2Fma => {
-            // SAFETY: the CPU has AVX2 and FMA (detected above).
+        (Isa::Avx512, Isa::Avx512) => {
+            // SAFETY: the CPU has AVX-512 F/VL/BW/DQ, AVX2 and FMA (detected).
+            unsafe { avx512(f) }
+        }
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        (Isa::Avx2Fma | Isa::Avx512, Isa::Avx2Fma | Isa::Avx512) => {
+            // SAFETY: the CPU has AVX2 and FMA (detected).
             unsafe { avx2_fma(f) }
         }
         _ => f(),
@@ -81,12 +94,19 @@ unsafe fn avx2_fma<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+#[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512bw,avx512dq")]
+unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// The baseline path is always there; on a CPU with AVX2 + FMA both are, and a loop run
-    /// through either gives the same bits (no contraction, no reassociation).
+    /// The baseline path is always there; on a CPU with AVX2 + FMA (and AVX-512) those are
+    /// too, and a loop run through any of them gives the same bits (no contraction, no
+    /// reassociation).
     #[test]
     fn both_paths_run_and_agree() {
         let isas = Isa::available();
