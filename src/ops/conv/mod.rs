@@ -254,12 +254,22 @@ impl<T: ConvOp> Op for T {
 
     /// 2-D stride-1 3x3, 1x5 and 5x1 convolutions with constant weights: the weights
     /// transformed for the Winograd path the policy picks ([`winograd::choose`]).
+    /// 3-D stride-1 3x3x3 ones: the weights of their 2-D view over (H, W) with the depth taps
+    /// as input channels ([`winograd::Planes::depth`], [`winograd::choose3`]).
     fn cpu_prepare(&self, constants: &[Option<&Tensor>], shapes: &[&[usize]]) -> Option<Prepared> {
-        if T::RANK != 4 || transposed::<T>() || shapes.len() < 2 {
+        if transposed::<T>() || shapes.len() < 2 {
             return None;
         }
         let w = constants.get(1).copied().flatten()?;
         let g = self.geo(shapes[0], shapes[1]).ok()?;
+        if T::RANK == 5 {
+            let kind = winograd::choose3(&g)?;
+            let (g2, _) = winograd::Planes::depth(&g)?;
+            let w2 = winograd::depth_weights(&w.data, g.cout, g.cin, g.k);
+            return Some(std::sync::Arc::new(winograd::transform_weights(
+                kind, &w2, g2.cout, g2.cin,
+            )));
+        }
         let kind = winograd::choose(&g, self.f4x4())?;
         Some(std::sync::Arc::new(winograd::transform_weights(
             kind, &w.data, g.cout, g.cin,
@@ -281,7 +291,11 @@ impl<T: ConvOp> Op for T {
                 .then(|| inputs[2 + epi.bias as usize].data.as_slice()),
             act: epi.act,
         };
-        winograd::conv(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
+        if T::RANK == 5 {
+            winograd::conv3(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
+        } else {
+            winograd::conv(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
+        }
     }
 
     /// The Winograd path reads the transformed weights, not the raw ones (input 1).

@@ -254,6 +254,18 @@ pub(crate) fn choose(g: &Geo, f4x4: bool) -> Option<Kind> {
     }
 }
 
+/// The measured policy for 3-D convolutions: stride-1 3x3x3 ones (padding 1 in H and W)
+/// with at least [`MIN_CHANNELS_3D`] input and output channels take F(2x2,3x3) on their 2-D
+/// view ([`Planes::depth`]); everything else keeps the direct (shifted-tap / im2col) path.
+pub(crate) fn choose3(g3: &Geo) -> Option<Kind> {
+    let (g2, _) = Planes::depth(g3)?;
+    (Kind::F2x2.fits(&g2) && g3.k[0] == 3 && g3.cin.min(g3.cout) >= MIN_CHANNELS_3D)
+        .then_some(Kind::F2x2)
+}
+
+/// 3-D layers narrower than this (in Cin or Cout) keep the direct path.
+pub(crate) const MIN_CHANNELS_3D: usize = 32;
+
 /// Weights transformed for one [`Kind`]: `u[(xi * cout + co) * cin + ci]`.
 #[derive(Debug)]
 pub(crate) struct WinoWeights {
@@ -334,17 +346,137 @@ pub(crate) fn conv_blocked(
     block: usize,
     isa: Isa,
 ) {
-    assert!(ww.kind.fits(g) && ww.cin == g.cin && ww.cout == g.cout);
-    match ww.kind {
-        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, x, &ww.u, epi, y, block, isa),
-        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, x, &ww.u, epi, y, block, isa),
-        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, x, &ww.u, epi, y, block, isa),
-        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, x, &ww.u, epi, y, block, isa),
+    conv_planes(g, Planes::flat(g), x, ww, epi, y, block, isa)
+}
+
+/// Where [`run`] reads its input planes and writes its output planes. A 2-D convolution's
+/// own ([`Planes::flat`]), or a stride-1 3-D convolution's seen as a 2-D one
+/// ([`Planes::depth`]): image `b = (batch, output depth z)`, input channel `ci = (depth tap a,
+/// channel c)` reading the input plane at depth `z + a - pd` (zeros outside the volume), and
+/// output plane `(batch, co, z)` of the `[N, Cout, Do, Ho, Wo]` output.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Planes {
+    /// Input depth, output depth, depth taps, depth padding.
+    d: usize,
+    dout: usize,
+    kd: usize,
+    pd: usize,
+    /// The true input channels (the 2-D view has `kd * cin`) and output channels.
+    cin: usize,
+    cout: usize,
+}
+
+impl Planes {
+    /// The planes of the 2-D convolution `g` itself.
+    pub fn flat(g: &Geo) -> Planes {
+        Planes {
+            d: 1,
+            dout: 1,
+            kd: 1,
+            pd: 0,
+            cin: g.cin,
+            cout: g.cout,
+        }
+    }
+
+    /// The stride-1 3-D convolution `g3` as a 2-D one over (H, W) whose input channels are
+    /// the (depth tap, channel) pairs: that geometry and its planes, or `None` where `g3` is
+    /// not a stride-1 3-D convolution.
+    pub fn depth(g3: &Geo) -> Option<(Geo, Planes)> {
+        if g3.s != [1; 3] || g3.k[0] < 2 {
+            return None;
+        }
+        let g2 = Geo::new(
+            g3.n * g3.o[0],
+            g3.k[0] * g3.cin,
+            [1, g3.i[1], g3.i[2]],
+            g3.cout,
+            [1, g3.k[1], g3.k[2]],
+            [1; 3],
+            [0, g3.p[1], g3.p[2]],
+        )
+        .ok()?;
+        let planes = Planes {
+            d: g3.i[0],
+            dout: g3.o[0],
+            kd: g3.k[0],
+            pd: g3.p[0],
+            cin: g3.cin,
+            cout: g3.cout,
+        };
+        Some((g2, planes))
+    }
+
+    /// The input plane image `b`, channel `ci` of the 2-D view reads, `None` for zeros.
+    #[inline]
+    fn input(&self, b: usize, ci: usize) -> Option<usize> {
+        let (nb, z) = (b / self.dout, b % self.dout);
+        let (a, c) = (ci / self.cin, ci % self.cin);
+        let iz = (z + a).checked_sub(self.pd).filter(|&iz| iz < self.d)?;
+        Some((nb * self.cin + c) * self.d + iz)
+    }
+
+    /// The output plane of image `b`, channel `co` of the 2-D view.
+    #[inline]
+    fn output(&self, b: usize, co: usize) -> usize {
+        let (nb, z) = (b / self.dout, b % self.dout);
+        (nb * self.cout + co) * self.dout + z
     }
 }
 
+/// Weights `w [Cout, Cin, kd, kh, kw]` of a 3-D convolution as the 2-D view's of
+/// [`Planes::depth`]: `[Cout, kd * Cin, kh, kw]`, input channel `a * Cin + c`.
+pub(crate) fn depth_weights(w: &[f32], cout: usize, cin: usize, k: [usize; 3]) -> Vec<f32> {
+    let [kd, kh, kw] = k;
+    let tap = kh * kw;
+    let mut out = vec![0f32; cout * kd * cin * tap];
+    for co in 0..cout {
+        for c in 0..cin {
+            for a in 0..kd {
+                let src = &w[((co * cin + c) * kd + a) * tap..][..tap];
+                out[((co * kd + a) * cin + c) * tap..][..tap].copy_from_slice(src);
+            }
+        }
+    }
+    out
+}
+
+/// `y = act(conv(x, w) + bias + residual)` for a stride-1 3-D convolution `g3` with the
+/// weights of its 2-D view ([`depth_weights`] transformed for `ww.kind`): one 2-D Winograd
+/// convolution over (H, W) whose channels are the (depth tap, channel) pairs, so each GEMM
+/// sums over the depth taps as well (K = kd * Cin).
+pub(crate) fn conv3(g3: &Geo, x: &[f32], ww: &WinoWeights, epi: Epi<'_>, y: &mut [f32]) {
+    let (g2, planes) = Planes::depth(g3).expect("a stride-1 3-D convolution");
+    let block = block_tiles(ww.kind, g2.cin, g2.cout, MAX_TILES);
+    conv_planes(&g2, planes, x, ww, epi, y, block, Isa::detected())
+}
+
+/// [`conv_blocked`] on the planes `planes` (the 2-D view `g` of them).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv_planes(
+    g: &Geo,
+    planes: Planes,
+    x: &[f32],
+    ww: &WinoWeights,
+    epi: Epi<'_>,
+    y: &mut [f32],
+    block: usize,
+    isa: Isa,
+) {
+    assert!(ww.kind.fits(g) && ww.cin == g.cin && ww.cout == g.cout);
+    let pl = planes;
+    match ww.kind {
+        Kind::F2x2 => run::<4, 2, 4, 2, F23, F23>(g, pl, x, &ww.u, epi, y, block, isa),
+        Kind::F4x4 => run::<6, 4, 6, 4, F43, F43>(g, pl, x, &ww.u, epi, y, block, isa),
+        Kind::F4W => run::<1, 1, 8, 4, Id, F45>(g, pl, x, &ww.u, epi, y, block, isa),
+        Kind::F4H => run::<8, 4, 1, 1, F45, Id>(g, pl, x, &ww.u, epi, y, block, isa),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>(
     g: &Geo,
+    planes: Planes,
     x: &[f32],
     u: &[f32],
     epi: Epi<'_>,
@@ -367,10 +499,14 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
     if rows == 0 || cout == 0 {
         return;
     }
-    assert!(x.len() >= n * cin * h * w && y.len() >= n * cout * ho * wo);
+    // Every plane the views read or write lies inside x / y (and the residual).
+    let nb = n / planes.dout;
+    assert!(n == nb * planes.dout && cin == planes.kd * planes.cin && cout == planes.cout);
+    let (x_len, y_len) = (nb * planes.cin * planes.d * h * w, n * cout * ho * wo);
+    assert!(x.len() >= x_len && y.len() >= y_len);
     assert!(u.len() >= a2 * cout * cin);
     assert!(epi.bias.is_none_or(|b| b.len() >= cout));
-    assert!(epi.res.is_none_or(|r| r.len() >= n * cout * ho * wo));
+    assert!(epi.res.is_none_or(|r| r.len() >= y_len));
     // Blocks of whole tile rows.
     let brows = block.div_ceil(tw).clamp(1, rows);
     let yp = SendPtr(y.as_mut_ptr());
@@ -390,7 +526,8 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
                     for ci in 0..cin {
                         for (rl, r) in (r0..r1).enumerate() {
                             let (b, ty) = (r / th, r % th);
-                            let plane = &x[(b * cin + ci) * h * w..][..h * w];
+                            // None: a depth tap outside the volume, read as zeros
+                            let plane = planes.input(b, ci).map(|p| &x[p * h * w..][..h * w]);
                             // vertical, straight from the input rows: rt[a][pw + x] = sum_i BTh[a][i]
                             // x[iy0 + i][x], zero outside the input
                             let rt = &mut s[..AH * wp];
@@ -408,6 +545,7 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
                                 for i in 0..AH {
                                     let c = H::AX.bt[a][i];
                                     let iy = iy0 + i as isize;
+                                    let Some(plane) = plane else { break };
                                     if c == 0.0 || iy < 0 || iy >= h as isize {
                                         continue;
                                     }
@@ -508,7 +646,7 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
                                 if oy >= ho {
                                     break;
                                 }
-                                let o = ((b * cout + co) * ho + oy) * wo;
+                                let o = (planes.output(b, co) * ho + oy) * wo;
                                 let vals = &mut orow[p * tw * MW..][..wo];
                                 if let Some(res) = epi.res {
                                     for (v, r) in vals.iter_mut().zip(&res[o..o + wo]) {
@@ -517,7 +655,8 @@ fn run<const AH: usize, const MH: usize, const AW: usize, const MW: usize, H, W>
                                 }
                                 epi.act.apply_slice(vals);
                                 // SAFETY: o + wo <= n * cout * ho * wo (asserted above); tile rows
-                                // are disjoint, so blocks write disjoint output rows.
+                                // are disjoint and `planes.output` is one-to-one, so blocks
+                                // write disjoint output rows.
                                 unsafe {
                                     std::ptr::copy_nonoverlapping(vals.as_ptr(), yp.0.add(o), wo)
                                 };
@@ -912,6 +1051,196 @@ mod exact {
                 }
             }
         }
+    }
+
+    /// `act(conv3d(x, w) + bias + res)` in f64, stride 1, padding `p` on every axis.
+    fn naive3(
+        x: &Tensor,
+        w: &Tensor,
+        p: usize,
+        bias: Option<&[f32]>,
+        res: Option<&[f32]>,
+        act: Act,
+    ) -> Vec<f64> {
+        let [n, cin, d, h, wd] = x.shape[..] else {
+            panic!()
+        };
+        let [cout, _, kd, kh, kw] = w.shape[..] else {
+            panic!()
+        };
+        let o = |i: usize, k: usize| i + 2 * p - k + 1;
+        let (od, oh, ow) = (o(d, kd), o(h, kh), o(wd, kw));
+        let at = |i: usize, k: usize, n: usize| (i + k).checked_sub(p).filter(|&v| v < n);
+        let mut y = vec![0f64; n * cout * od * oh * ow];
+        for b in 0..n {
+            for co in 0..cout {
+                for z in 0..od {
+                    for yy in 0..oh {
+                        for xx in 0..ow {
+                            let mut acc = bias.map_or(0.0, |b| b[co] as f64);
+                            for c in 0..cin {
+                                for a in 0..kd {
+                                    for u in 0..kh {
+                                        for v in 0..kw {
+                                            let (Some(iz), Some(iy), Some(ix)) =
+                                                (at(z, a, d), at(yy, u, h), at(xx, v, wd))
+                                            else {
+                                                continue;
+                                            };
+                                            let xi = (((b * cin + c) * d + iz) * h + iy) * wd + ix;
+                                            let wi = (((co * cin + c) * kd + a) * kh + u) * kw + v;
+                                            acc += x.data[xi] as f64 * w.data[wi] as f64;
+                                        }
+                                    }
+                                }
+                            }
+                            let i = (((b * cout + co) * od + z) * oh + yy) * ow + xx;
+                            if let Some(r) = res {
+                                acc += r[i] as f64;
+                            }
+                            y[i] = match act {
+                                Act::Relu => acc.max(0.0),
+                                _ => acc,
+                            };
+                        }
+                    }
+                }
+            }
+        }
+        y
+    }
+
+    /// The 3-D path (F(2x2,3x3) on the 2-D view whose channels are the depth taps x channels,
+    /// [`Planes::depth`]) against the f64 convolution at odd sizes (two volumes, D 5, H 7,
+    /// W 13 and 37, 3 -> 5 channels), padding 1 ("same", zeros read for the depth taps outside
+    /// the volume) and 0, with and without bias + residual + ReLU, in one block and in blocks
+    /// of one tile row, on every code path this CPU has: within F(2x2)'s bound of the 2-D
+    /// test, with the same bits on every path.
+    #[test]
+    fn conv3_matches_naive_f64_at_odd_sizes() {
+        let mut rng = crate::ops::Rng::new(31);
+        let (n, cin, cout, d, h) = (2, 3, 5, 5, 7);
+        for w in [13, 37] {
+            for p in [1, 0] {
+                for epi_on in [false, true] {
+                    let o = |i: usize| i + 2 * p - 2;
+                    let x = rng.tensor(&[n, cin, d, h, w], 1.0);
+                    let wt = rng.tensor(&[cout, cin, 3, 3, 3], 0.5);
+                    let bias = rng.tensor(&[cout], 0.5);
+                    let res = rng.tensor(&[n, cout, o(d), o(h), o(w)], 1.0);
+                    let act = if epi_on { Act::Relu } else { Act::None };
+                    let (b, r) = if epi_on {
+                        (Some(bias.data.as_slice()), Some(res.data.as_slice()))
+                    } else {
+                        (None, None)
+                    };
+                    let want = naive3(&x, &wt, p, b, r, act);
+                    let g3 =
+                        super::super::conv_geo(&x.shape, &wt.shape, 5, [1; 3], [p; 3]).unwrap();
+                    let (g2, planes) = Planes::depth(&g3).unwrap();
+                    assert_eq!((g2.n, g2.cin), (n * o(d), 3 * cin));
+                    let w2 = depth_weights(&wt.data, cout, cin, [3, 3, 3]);
+                    let ww = transform_weights(Kind::F2x2, &w2, cout, 3 * cin);
+                    for block in [1, 1000] {
+                        let mut first: Option<Vec<f32>> = None;
+                        for isa in Isa::available() {
+                            let mut y = vec![f32::NAN; want.len()];
+                            let e = Epi {
+                                bias: b,
+                                res: r,
+                                act,
+                            };
+                            conv_planes(&g2, planes, &x.data, &ww, e, &mut y, block, isa);
+                            let e = err(&y, &want);
+                            assert!(
+                                e <= 1e-6,
+                                "W {w} pad {p} epilogue {epi_on} block {block} {isa:?}: \
+                                 error {e:.2e} > 1e-6"
+                            );
+                            match &first {
+                                None => first = Some(y),
+                                Some(f) => assert!(
+                                    f.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
+                                    "W {w} pad {p} {isa:?}: other bits"
+                                ),
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The 3-D policy: stride-1 3x3x3 layers of 32+ channels take F(2x2) on their 2-D view;
+    /// strided, 1x1x1 and narrower ones (the network's 8 -> 16, 16 -> 16, 32 -> 16, 16 -> 8)
+    /// keep the direct path, and a compiled program runs the prepared weights (the op's own
+    /// prepared run, bit for bit).
+    #[test]
+    fn policy_3d_and_prepared_run() {
+        use crate::ops::Conv3d;
+        let prep = |op: &Conv3d, x: &[usize], w: &[usize]| {
+            let wt = Tensor::zeros(w);
+            op.cpu_prepare(&[None, Some(&wt)], &[x, w])
+                .and_then(|p| p.downcast_ref::<WinoWeights>().map(|ww| ww.kind))
+        };
+        let x = [1, 32, 5, 7, 9];
+        assert_eq!(
+            prep(&Conv3d::new(1, 1), &x, &[32, 32, 3, 3, 3]),
+            Some(Kind::F2x2)
+        );
+        assert_eq!(
+            prep(&Conv3d::new(1, 1), &x, &[64, 32, 3, 3, 3]),
+            Some(Kind::F2x2)
+        );
+        assert_eq!(prep(&Conv3d::new(1, 1), &x, &[16, 32, 3, 3, 3]), None);
+        assert_eq!(prep(&Conv3d::new(2, 1), &x, &[64, 32, 3, 3, 3]), None);
+        assert_eq!(prep(&Conv3d::new(1, 0), &x, &[32, 32, 1, 1, 1]), None);
+        assert_eq!(
+            prep(&Conv3d::new(1, 1), &[1, 16, 5, 7, 9], &[16, 16, 3, 3, 3]),
+            None
+        );
+        // the compiled program against the op's own prepared run and the direct path
+        let op = Conv3d::new(1, 1).with_bias().with_residual().act(Act::Relu);
+        let case = Case::new(op.clone())
+            .input(&[1, 32, 5, 7, 9], 1.0)
+            .constant(&[33, 32, 3, 3, 3], 0.1)
+            .constant(&[33], 0.5)
+            .input(&[1, 33, 5, 7, 9], 1.0);
+        let b = case.build(5).unwrap();
+        let mut p = b
+            .program(&crate::graph::Backend::Cpu, CompileOptions::default())
+            .unwrap();
+        p.run().unwrap();
+        let got = p.read(b.outputs[0]).unwrap();
+        let node = &b.graph.nodes[0];
+        let ins: Vec<Tensor> = node
+            .inputs
+            .iter()
+            .map(|&i| match &b.graph.tensors[i.idx()].kind {
+                crate::graph::TensorKind::Constant(c) => (**c).clone(),
+                _ => b.values.iter().find(|(id, _)| *id == i).unwrap().1.clone(),
+            })
+            .collect();
+        let refs: Vec<&Tensor> = ins.iter().collect();
+        let shapes: Vec<&[usize]> = ins.iter().map(|t| t.shape.as_slice()).collect();
+        let consts = [None, Some(&ins[1]), Some(&ins[2]), None];
+        let pr = op
+            .cpu_prepare(&consts, &shapes)
+            .expect("a 32 -> 33 3x3x3 layer");
+        let mut out = vec![Tensor::zeros(&got.shape)];
+        op.cpu_prepared(&refs, &pr, &mut out);
+        assert_eq!(got.data, out[0].data);
+        let direct = run_cpu(&op, &refs);
+        assert_ne!(
+            got.data, direct.data,
+            "the Winograd path gave the direct bits"
+        );
+        let e = got
+            .data
+            .iter()
+            .zip(&direct.data)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(e < 1e-4, "Winograd vs direct: {e:e}");
     }
 
     /// The policy: stride-1 3x3 layers of 32+ channels take F(2x2), or F(4x4) where the layer
