@@ -9,7 +9,9 @@
 //! The network uses 3x3x3 with stride 1 or 2 and padding 1 (`convbn_3d`), and 1x1x1 (`redir*`,
 //! `final1x1`); BatchNorm3d (eval) is folded into `w` and `bias` at model load. CPU and GPU
 //! are the family's (see [`super`]): the column matrix of a whole 1/4-scale volume (2 GB) is
-//! never built on the CPU, and the GPU gathers it on the fly.
+//! never built on the CPU, and the GPU gathers it on the fly. On the CPU backend the stride-1
+//! 3x3x3 layers of 32+ channels run Winograd F(2x2,3x3) on their 2-D view with the depth taps
+//! as input channels (`winograd::choose3`, prepared weights like the 2-D layers').
 
 use super::{epilogue_builders, ConvOp, Epilogue, Geo, WeightLayout};
 use crate::ops::Act;

@@ -38,10 +38,19 @@
 //!   [`choose`]);
 //! - 1x5 / 5x1 layers with Cin and Cout >= [`MIN_CHANNELS`] (32) take the 1-D `F(4,5)`
 //!   (1.5-3x faster, golden drift no larger than direct's);
-//! - everything else (strided, 7x7, 1x1, 3-D) keeps the direct path.
+//! - stride-1 3x3x3 **3-D** layers with Cin and Cout >= [`MIN_CHANNELS_3D`] (32) take
+//!   `F(2x2,3x3)` on their 2-D view ([`Planes::depth`], [`choose3`]): one 2-D convolution over
+//!   (H, W) per output depth whose input channels are the (depth tap, channel) pairs, so each
+//!   position's GEMM has K = 3 Cin and sums the depth taps too (the input planes of the three
+//!   taps are transformed once per output depth each; zeros outside the volume). Measured on
+//!   the 2-vCPU AMD EPYC (Zen 5, AVX-512) machine against the shifted-tap direct path (`bench
+//!   vol3d --cpu-conv both`): 32 -> 32 @32x120x160 1.15x, 64 -> 64 @16x60x80 1.4x,
+//!   128 -> 128 @8x30x40 1.6x; the 8 -> 16, 32 -> 16 and 16 -> 8 layers 0.9-0.95x (bound by
+//!   the transforms), so they keep the direct path; F(4x4) was no faster on any of them;
+//! - everything else (strided, 7x7, 1x1, 1x1x1, transposed) keeps the direct path.
 //!
-//! The transforms and the epilogue run compiled for AVX2 + FMA where the CPU has both
-//! ([`simd::with`], chosen at run time; the same bits as the baseline x86-64 code). The
+//! The transforms and the epilogue run compiled for AVX-512, or AVX2 + FMA, where the CPU
+//! has them ([`simd::with`], chosen at run time; the same bits as the baseline x86-64 code). The
 //! 16-channel layers still do not pay with it: their transforms are bound by memory traffic
 //! (the 4x / 2.25x larger transformed tiles written and read again), not by the vector width.
 //!
