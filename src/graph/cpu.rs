@@ -179,6 +179,42 @@ fn run_pooled(
     };
     for (ni, node) in g.nodes.iter().enumerate() {
         let t0 = std::time::Instant::now();
+        // In place (Op::cpu_in_place_ok): the output takes over input 0's buffer, which this
+        // node reads for the last time (a value, not a graph input, constant or kept tensor).
+        let x0 = node.inputs.first().copied();
+        let in_place = node.op.cpu_in_place_ok()
+            && node.outputs.len() == 1
+            && x0.is_some_and(|x| {
+                matches!(g.tensors[x.idx()].kind, TensorKind::Value)
+                    && last[x.idx()] == ni
+                    && !node.inputs[1..].contains(&x)
+                    && g.shape(x) == g.shape(node.outputs[0])
+                    && vals.contains_key(&x)
+            })
+            && !matches!(prepared, Prep::Kept(p) if p.get(ni).is_some_and(Option::is_some))
+            && !matches!(prepared, Prep::PerRun(gr) if gr.of[ni].is_some());
+        if in_place {
+            let x = x0.expect("checked");
+            let mut t = vals.remove(&x).expect("checked");
+            live -= g.tensors[x.idx()].bytes();
+            {
+                let rest: Vec<&Tensor> = node.inputs[1..]
+                    .iter()
+                    .map(|&i| value_of(g, inputs, &vals, i))
+                    .collect();
+                node.op.cpu_in_place(&rest, &mut t);
+            }
+            node_seconds.push(t0.elapsed().as_secs_f64());
+            let o = node.outputs[0];
+            live += g.tensors[o.idx()].bytes();
+            vals.insert(o, t);
+            peak = peak.max(live);
+            if let Some(f) = observe.as_mut() {
+                f(ni, &[(o, &vals[&o])]);
+            }
+            free_last_uses(g, node, ni, &last, &mut vals, &mut live, &mut pool, peak);
+            continue;
+        }
         let writes_all = node.op.cpu_writes_all();
         let mut outs: Vec<Tensor> = node
             .outputs
@@ -196,13 +232,7 @@ fn run_pooled(
             let ins: Vec<&Tensor> = node
                 .inputs
                 .iter()
-                .map(|&i| match &g.tensors[i.idx()].kind {
-                    TensorKind::Constant(c) => c.as_ref(),
-                    TensorKind::Input => &inputs[&i],
-                    TensorKind::Value => vals
-                        .get(&i)
-                        .expect("graph order: value read before it was produced"),
-                })
+                .map(|&i| value_of(g, inputs, &vals, i))
                 .collect();
             let p = match prepared {
                 Prep::Off => None,
@@ -241,23 +271,7 @@ fn run_pooled(
                 node.outputs.iter().map(|&o| (o, &vals[&o])).collect();
             f(ni, &v);
         }
-        let mut done = Vec::new(); // an input read twice by this node ends once
-        for &t in node.inputs.iter().chain(&node.outputs) {
-            if last[t.idx()] != ni || done.contains(&t) {
-                continue;
-            }
-            done.push(t);
-            match g.tensors[t.idx()].kind {
-                TensorKind::Constant(_) => {}
-                TensorKind::Input => live -= g.tensors[t.idx()].bytes(),
-                TensorKind::Value => {
-                    if let Some(v) = vals.remove(&t) {
-                        live -= g.tensors[t.idx()].bytes();
-                        pool.put(v.data, peak.saturating_sub(live));
-                    }
-                }
-            }
-        }
+        free_last_uses(g, node, ni, &last, &mut vals, &mut live, &mut pool, peak);
     }
     Ok(CpuRun {
         values: vals,
@@ -266,6 +280,53 @@ fn run_pooled(
         prepared_peak_bytes: prepared_peak,
         node_seconds,
     })
+}
+
+/// The tensor `i` a node reads: a constant, a graph input or a value produced earlier.
+fn value_of<'a>(
+    g: &'a Graph,
+    inputs: &'a HashMap<TensorId, Tensor>,
+    vals: &'a HashMap<TensorId, Tensor>,
+    i: TensorId,
+) -> &'a Tensor {
+    match &g.tensors[i.idx()].kind {
+        TensorKind::Constant(c) => c.as_ref(),
+        TensorKind::Input => &inputs[&i],
+        TensorKind::Value => vals
+            .get(&i)
+            .expect("graph order: value read before it was produced"),
+    }
+}
+
+/// Free what node `ni` read or wrote for the last time (values go to the pool).
+#[allow(clippy::too_many_arguments)]
+fn free_last_uses(
+    g: &Graph,
+    node: &super::Node,
+    ni: usize,
+    last: &[usize],
+    vals: &mut HashMap<TensorId, Tensor>,
+    live: &mut u64,
+    pool: &mut Pool,
+    peak: u64,
+) {
+    let mut done = Vec::new(); // an input read twice by this node ends once
+    for &t in node.inputs.iter().chain(&node.outputs) {
+        if last[t.idx()] != ni || done.contains(&t) {
+            continue;
+        }
+        done.push(t);
+        match g.tensors[t.idx()].kind {
+            TensorKind::Constant(_) => {}
+            TensorKind::Input => *live -= g.tensors[t.idx()].bytes(),
+            TensorKind::Value => {
+                if let Some(v) = vals.remove(&t) {
+                    *live -= g.tensors[t.idx()].bytes();
+                    pool.put(v.data, peak.saturating_sub(*live));
+                }
+            }
+        }
+    }
 }
 
 /// Smallest buffer the pool keeps: glibc's largest mmap threshold. Smaller ones go back to
@@ -490,6 +551,49 @@ mod tests {
 
     /// The pool hands a freed buffer of the same length to a later output, zero-filled
     /// unless the op writes everything, and keeps nothing beyond its room.
+    /// A norm whose input is read for the last time runs in place: the same bits as out of
+    /// place (its input kept alive by a later reader, or observed), and the run's live peak
+    /// holds one buffer for the two; a norm whose input is read again does not.
+    #[test]
+    fn norms_run_in_place_where_the_input_ends() {
+        let mut rng = Rng::new(12);
+        let shape = [1, 6, 9, 11];
+        let bytes = 6 * 9 * 11 * 4;
+        let mut g = Graph::new();
+        let x = g.input("x", &shape);
+        let wv = rng.tensor(&[6, 6, 3, 3], 0.2);
+        let w = g.constant("w", wv.clone());
+        let a = g.op1("a", Conv2d::new(1, 1), &[x, w]).unwrap();
+        let n = InstanceNorm::new(Act::Mish).with_residual();
+        let b = g.op1("b", n.clone(), &[a, x]).unwrap();
+        g.mark_output(b);
+        // the same, a's value also read after the norm (so not in place)
+        let mut g2 = Graph::new();
+        let x2 = g2.input("x", &shape);
+        let w2 = g2.constant("w", wv);
+        let a2 = g2.op1("a", Conv2d::new(1, 1), &[x2, w2]).unwrap();
+        let b2 = g2.op1("b", n, &[a2, x2]).unwrap();
+        let c2 = g2
+            .op1(
+                "c",
+                crate::ops::Binary::new(crate::ops::BinOp::Add),
+                &[b2, a2],
+            )
+            .unwrap();
+        g2.mark_output(b2);
+        g2.mark_output(c2);
+        let xv = rng.tensor(&shape, 1.0);
+        let inputs = HashMap::from([(x, xv.clone())]);
+        let r = run(&g, &inputs, &Prep::Off, &[], None).unwrap();
+        let inputs2 = HashMap::from([(x2, xv)]);
+        let r2 = run(&g2, &inputs2, &Prep::Off, &[], None).unwrap();
+        assert_eq!(r.values[&b].data, r2.values[&b2].data);
+        // live: x and a, then b over a's buffer (x read last by b: freed after)
+        assert_eq!(r.peak_bytes, 2 * bytes);
+        // live: x, a and b, then c
+        assert!(r2.peak_bytes >= 3 * bytes, "{}", r2.peak_bytes);
+    }
+
     #[test]
     fn pool_reuses_by_length_within_its_room() {
         let n = 1000;

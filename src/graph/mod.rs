@@ -170,6 +170,24 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     fn cpu_writes_all(&self) -> bool {
         false
     }
+    /// CPU only: whether the executor may run this node in place, writing its one output over
+    /// input 0 where that input is a value read for the last time by this node and has the
+    /// output's shape ([`Op::cpu_in_place`] then runs instead of [`Op::cpu`]). Default
+    /// `false`.
+    fn cpu_in_place_ok(&self) -> bool {
+        false
+    }
+    /// CPU only: the run in place of a node whose [`Op::cpu_in_place_ok`] is true: `io` holds
+    /// input 0 on entry and must hold output 0 (the same values [`Op::cpu`] gives, bit for
+    /// bit) on return; `rest` are inputs 1... The default runs [`Op::cpu`] on a copy.
+    fn cpu_in_place(&self, rest: &[&Tensor], io: &mut Tensor) {
+        let x = io.clone();
+        let mut ins = vec![&x];
+        ins.extend_from_slice(rest);
+        let mut out = vec![Tensor::zeros(&x.shape)];
+        self.cpu(&ins, &mut out);
+        *io = out.remove(0);
+    }
     /// Record the GPU dispatches of this op.
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()>;
     /// Scratch buffers (in f32 elements) the GPU path needs while this node runs.

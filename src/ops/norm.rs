@@ -88,6 +88,18 @@ impl Op for InstanceNorm {
         true
     }
 
+    /// Plane by plane, the statistics read before the plane is overwritten: in place gives
+    /// the same bits (test `in_place_gives_the_same_bits`), and the executor then holds one
+    /// buffer for the norm's input and output (the full-resolution 64-channel maps of the
+    /// context encoder are 75 MiB each at 480x640).
+    fn cpu_in_place_ok(&self) -> bool {
+        true
+    }
+
+    fn cpu_in_place(&self, rest: &[&Tensor], io: &mut Tensor) {
+        self.cpu_isa_io(None, rest, io, Isa::detected())
+    }
+
     fn scratch(&self, inputs: &[&[usize]]) -> Vec<usize> {
         let x = inputs[0];
         let planes = x[0] * x[1];
@@ -156,41 +168,57 @@ impl InstanceNorm {
     /// [`Op::cpu`] with the loops compiled for `isa` ([`simd::with`]: the same bits on every
     /// path).
     fn cpu_isa(&self, inputs: &[&Tensor], outputs: &mut [Tensor], isa: Isa) {
-        let x = inputs[0];
-        let hw = x.shape[2] * x.shape[3];
+        self.cpu_isa_io(Some(inputs[0]), &inputs[1..], &mut outputs[0], isa)
+    }
+
+    /// The norm of `x` into `y`, or of `y` in place where `x` is `None`; `rest` holds the
+    /// residual (if any).
+    fn cpu_isa_io(&self, x: Option<&Tensor>, rest: &[&Tensor], y: &mut Tensor, isa: Isa) {
+        let hw = y.shape[2] * y.shape[3];
         let res = if self.residual {
-            Some(inputs[1].data.as_slice())
+            Some(rest[0].data.as_slice())
         } else {
             None
         };
         let act = self.act;
-        outputs[0]
-            .data
-            .par_chunks_mut(hw)
-            .enumerate()
-            .for_each(|(p, y)| {
-                simd::with(
-                    isa,
-                    #[inline(always)]
-                    || {
-                        let xp = &x.data[p * hw..(p + 1) * hw];
-                        let rp = res.map(|r| &r[p * hw..(p + 1) * hw]);
-                        let st = plane_stats(xp);
-                        // One pass: normalise, + residual, activation; the activation chosen
-                        // once outside the loop so the piecewise-linear ones vectorise.
-                        match act {
-                            Act::None => apply_plane(y, xp, rp, st, |v| v),
-                            Act::Relu => apply_plane(y, xp, rp, st, |v| v.max(0.0)),
-                            Act::LeakyRelu(a) => {
-                                apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
-                            }
-                            // a constant activation: its match folds and the loop vectorises
-                            Act::Mish => apply_plane(y, xp, rp, st, |v| Act::Mish.apply(v)),
-                            _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
+        y.data.par_chunks_mut(hw).enumerate().for_each(|(p, y)| {
+            simd::with(
+                isa,
+                #[inline(always)]
+                || {
+                    let rp = res.map(|r| &r[p * hw..(p + 1) * hw]);
+                    let xp = match x {
+                        Some(x) => &x.data[p * hw..(p + 1) * hw],
+                        None => {
+                            // in place: the plane's statistics, then the plane rewritten
+                            let st = plane_stats(y);
+                            return match act {
+                                Act::None => apply_in_place(y, rp, st, |v| v),
+                                Act::Relu => apply_in_place(y, rp, st, |v| v.max(0.0)),
+                                Act::LeakyRelu(a) => {
+                                    apply_in_place(y, rp, st, |v| if v >= 0.0 { v } else { v * a })
+                                }
+                                Act::Mish => apply_in_place(y, rp, st, |v| Act::Mish.apply(v)),
+                                _ => apply_in_place(y, rp, st, |v| act.apply(v)),
+                            };
                         }
-                    },
-                )
-            });
+                    };
+                    let st = plane_stats(xp);
+                    // One pass: normalise, + residual, activation; the activation chosen
+                    // once outside the loop so the piecewise-linear ones vectorise.
+                    match act {
+                        Act::None => apply_plane(y, xp, rp, st, |v| v),
+                        Act::Relu => apply_plane(y, xp, rp, st, |v| v.max(0.0)),
+                        Act::LeakyRelu(a) => {
+                            apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
+                        }
+                        // a constant activation: its match folds and the loop vectorises
+                        Act::Mish => apply_plane(y, xp, rp, st, |v| Act::Mish.apply(v)),
+                        _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
+                    }
+                },
+            )
+        });
     }
 }
 
@@ -212,6 +240,28 @@ fn apply_plane(
         None => {
             for (v, &xv) in y.iter_mut().zip(x) {
                 *v = act(((xv as f64 - mean) * rstd) as f32);
+            }
+        }
+    }
+}
+
+/// [`apply_plane`] with `y` holding the plane's input: the same operations, so the same bits.
+#[inline(always)]
+fn apply_in_place(
+    y: &mut [f32],
+    res: Option<&[f32]>,
+    (mean, rstd): (f64, f64),
+    act: impl Fn(f32) -> f32,
+) {
+    match res {
+        Some(r) => {
+            for (v, &rv) in y.iter_mut().zip(r) {
+                *v = act(((*v as f64 - mean) * rstd) as f32 + rv);
+            }
+        }
+        None => {
+            for v in y.iter_mut() {
+                *v = act(((*v as f64 - mean) * rstd) as f32);
             }
         }
     }
@@ -538,6 +588,17 @@ mod tests {
                         .zip(&got.data)
                         .all(|(a, b)| a.to_bits() == b.to_bits()),
                     "{shape:?} {act:?} {isa:?}: other bits"
+                );
+                // in place (the CPU executor's path when the input is read last here)
+                let mut io = x.clone();
+                let rest: Vec<&Tensor> = if res { vec![&r] } else { vec![] };
+                op.cpu_isa_io(None, &rest, &mut io, isa);
+                assert!(
+                    io.data
+                        .iter()
+                        .zip(&got.data)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{shape:?} {act:?} {isa:?}: in place, other bits"
                 );
             }
         }
