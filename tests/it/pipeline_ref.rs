@@ -35,8 +35,15 @@ pub fn machine() -> String {
     format!("{} {}", std::env::consts::ARCH, f.join("+"))
 }
 
-/// The digests apply to the CPU backend here.
-pub fn cpu_digests_apply() -> bool {
+/// The version of the CPU backend's float results: bumped when they change on purpose, so
+/// that digests of CPU outputs recorded before no longer apply (until re-recorded with
+/// `BICMP_RECORD_DIGESTS=1` on the recorded machine kind, which also writes this version into
+/// reference.json). 2: Mish through `exp_f64` (a few values 1 ulp apart from libm's exp),
+/// the 3-D Winograd path and the gemm crate's AVX-512 kernels (2026-12-24).
+pub const CPU_NUMERICS: u64 = 2;
+
+/// This machine is the kind the digests were recorded on (CPU features, see [`machine`]).
+fn machine_matches() -> bool {
     let ok = reference()["machine"]["signature"].as_str() == Some(machine().as_str());
     if !ok {
         eprintln!(
@@ -48,6 +55,44 @@ pub fn cpu_digests_apply() -> bool {
     ok
 }
 
+/// The digests apply to the CPU backend here: the recorded machine kind, and CPU results of
+/// the recorded version ([`CPU_NUMERICS`]).
+pub fn cpu_digests_apply() -> bool {
+    if !machine_matches() {
+        return false;
+    }
+    let recorded = reference()["machine"]["cpu_numerics"].as_u64().unwrap_or(1);
+    if recorded == CPU_NUMERICS {
+        return true;
+    }
+    if std::env::var_os("BICMP_RECORD_DIGESTS").is_some() {
+        record_numerics(recorded);
+        return true;
+    }
+    eprintln!(
+        "note: CPU byte-identity not checked: the digests are of CPU numerics version \
+         {recorded}, this build's is {CPU_NUMERICS} (re-record with BICMP_RECORD_DIGESTS=1 on \
+         the recorded machine kind)"
+    );
+    false
+}
+
+/// Write [`CPU_NUMERICS`] over the recorded version `old` in reference.json.
+fn record_numerics(old: u64) {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pipeline/reference.json");
+    let text = std::fs::read_to_string(&p).unwrap();
+    let (from, to) = (
+        format!("\"cpu_numerics\": {old}"),
+        format!("\"cpu_numerics\": {CPU_NUMERICS}"),
+    );
+    if text.contains(&from) {
+        std::fs::write(&p, text.replacen(&from, &to, 1)).unwrap();
+        eprintln!("recorded machine.cpu_numerics = {CPU_NUMERICS}");
+    }
+}
+
 /// The digests apply to this GPU backend (lavapipe of the recorded version on the recorded
 /// machine kind).
 pub fn gpu_digests_apply(b: &bicmp::graph::Backend) -> bool {
@@ -55,8 +100,10 @@ pub fn gpu_digests_apply(b: &bicmp::graph::Backend) -> bool {
         bicmp::graph::Backend::Gpu(g) => g.info.name.clone(),
         bicmp::graph::Backend::Cpu => return false,
     };
+    // The GPU outputs do not depend on the CPU numerics version (only the CPU features:
+    // the event representations and the warp run on the CPU first).
     let ok =
-        cpu_digests_apply() && reference()["machine"]["lavapipe"].as_str() == Some(name.as_str());
+        machine_matches() && reference()["machine"]["lavapipe"].as_str() == Some(name.as_str());
     if !ok {
         eprintln!("note: GPU byte-identity not checked on {name}");
     }
