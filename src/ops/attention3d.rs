@@ -202,9 +202,16 @@ impl Op for WindowAttention3d {
         for img in 0..g.n {
             let q_img = &qkv[img * 3 * g.c * vox..(img + 1) * 3 * g.c * vox];
             // Per window: (token voxels, output [tok][C]); real tokens only are written back.
+            let isa = crate::ops::simd::Isa::detected();
             let wins: Vec<(Vec<Option<usize>>, Vec<f32>)> = (0..g.nwin())
                 .into_par_iter()
-                .map(|wi| window_cpu(&g, self.heads, q_img, bias, wi))
+                .map(|wi| {
+                    crate::ops::simd::with(
+                        isa,
+                        #[inline(always)]
+                        || window_cpu(&g, self.heads, q_img, bias, wi),
+                    )
+                })
                 .collect();
             let yb = &mut y[img * g.c * vox..(img + 1) * g.c * vox];
             for (voxels, out) in wins {
@@ -279,6 +286,7 @@ fn scale(hd: usize) -> f32 {
 
 /// One window of one image: the voxel index of each token (None when padded) and the output
 /// rows [token][C].
+#[inline(always)]
 fn window_cpu(
     g: &GeoA,
     heads: usize,
@@ -308,25 +316,40 @@ fn window_cpu(
     let sc = scale(hd);
     let mut out = vec![0f32; tok * c];
     let mut s = vec![0f32; tok];
+    // The head's keys transposed, kt[j * tok + u]: the scores of one query are then a loop
+    // over the keys u (it vectorises) per feature j, each score summed over j in order, as
+    // a dot product would.
+    let mut kt = vec![0f32; hd * tok];
     for h in 0..heads {
         let (q0, k0, v0) = (h * hd, c + h * hd, 2 * c + h * hd);
+        for u in 0..tok {
+            for j in 0..hd {
+                kt[j * tok + u] = f[u * 3 * c + k0 + j];
+            }
+        }
         for t in 0..tok {
             let q = &f[t * 3 * c + q0..][..hd];
+            s.fill(0.0);
+            for (j, &qj) in q.iter().enumerate() {
+                for (su, &k) in s.iter_mut().zip(&kt[j * tok..(j + 1) * tok]) {
+                    *su += qj * k;
+                }
+            }
             for (u, su) in s.iter_mut().enumerate() {
-                let k = &f[u * 3 * c + k0..][..hd];
-                let dot: f32 = q.iter().zip(k).map(|(a, b)| a * b).sum();
-                let mut v = dot * sc;
+                let mut v = *su * sc;
                 if g.masked && voxels[t].is_none() != voxels[u].is_none() {
                     v += -1000.0;
                 }
                 *su = v;
             }
             let mx = s.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let mut sum = 0f32;
+            // the exponentials in a loop of their own (it vectorises: `exp_f64` is plain
+            // arithmetic; rounded to f32 it is the correctly rounded expf but in rare ties),
+            // then their sum in order
             for v in s.iter_mut() {
-                *v = (*v - mx).exp();
-                sum += *v;
+                *v = crate::ops::exp_f64((*v - mx) as f64) as f32;
             }
+            let sum: f32 = s.iter().fold(0f32, |a, &v| a + v);
             let o = &mut out[t * c + h * hd..][..hd];
             for (u, &e) in s.iter().enumerate() {
                 let a = e / sum;

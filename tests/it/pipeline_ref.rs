@@ -38,7 +38,7 @@ pub fn machine() -> String {
 /// The version of the CPU backend's float results: bumped when they change on purpose, so
 /// that digests of CPU outputs recorded before no longer apply (until re-recorded with
 /// `BICMP_RECORD_DIGESTS=1` on the recorded machine kind, which also writes this version into
-/// reference.json). 2: Mish through `exp_f64` (a few values 1 ulp apart from libm's exp),
+/// reference.json). 2: Mish and the window attention's softmax through `exp_f64`,
 /// the 3-D Winograd path and the gemm crate's AVX-512 kernels (2026-12-24).
 pub const CPU_NUMERICS: u64 = 2;
 
