@@ -10,6 +10,10 @@
 //! run's live peak so far (live + pooled <= peak, trimmed when new outputs grow the live set),
 //! so the memory held never exceeds the live peak the run reports. A pooled buffer is zero-filled before reuse unless
 //! the op writes every output value ([`super::Op::cpu_writes_all`]).
+//!
+//! A node whose op can run in place ([`super::Op::cpu_in_place_ok`]: instance norm) and whose
+//! input 0 is a value it reads for the last time, of the output's shape, writes its output
+//! over that input's buffer ([`super::Op::cpu_in_place`]): one buffer for the two.
 
 use super::{Graph, Prepared, TensorId, TensorKind};
 use crate::bail;
