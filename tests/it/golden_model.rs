@@ -55,11 +55,32 @@ const NOT_OBSERVABLE: &[(&str, &str)] = &[
     ),
 ];
 
-/// Compare every reference tensor with the dump; returns the failures.
+/// Compare every reference tensor with the dump under the golden bounds ([`bounds`]);
+/// returns the failures.
 fn compare(
     r: &BTreeMap<String, RawTensor>,
     got: &BTreeMap<String, Tensor>,
     backend: &str,
+) -> Vec<String> {
+    compare_with(r, got, |name, g, want| {
+        let d = diff(g, want);
+        let (rl, ma) = bounds(name, d.max_abs_ref);
+        let ok = d.non_finite == 0 && d.rel_l2 <= rl && d.max_abs <= ma;
+        eprintln!(
+            "{backend:>4} {name:<34} {d} {}",
+            if ok { "ok" } else { "FAIL" }
+        );
+        (!ok).then(|| format!("{name}: {d} (bounds rel_l2 {rl:.1e}, max_abs {ma:.1e})"))
+    })
+}
+
+/// Every observable reference tensor against the dump `got` with `check(name, got, want)`,
+/// which returns a failure message or `None`; a tensor not produced or of another shape
+/// fails. At least 100 tensors must be compared.
+fn compare_with(
+    r: &BTreeMap<String, RawTensor>,
+    got: &BTreeMap<String, Tensor>,
+    check: impl Fn(&str, &[f32], &[f32]) -> Option<String>,
 ) -> Vec<String> {
     let mut failures = Vec::new();
     let mut checked = 0;
@@ -82,22 +103,45 @@ fn compare(
             ));
             continue;
         }
-        let d = diff(&g.data, &want.data);
-        let (rl, ma) = bounds(name, d.max_abs_ref);
-        let ok = d.non_finite == 0 && d.rel_l2 <= rl && d.max_abs <= ma;
-        eprintln!(
-            "{backend:>4} {name:<34} {d} {}",
-            if ok { "ok" } else { "FAIL" }
-        );
-        if !ok {
-            failures.push(format!(
-                "{name}: {d} (bounds rel_l2 {rl:.1e}, max_abs {ma:.1e})"
-            ));
-        }
+        failures.extend(check(name, &g.data, &want.data));
         checked += 1;
     }
     assert!(checked >= 100, "only {checked} reference tensors compared");
     failures
+}
+
+/// Case 2's reference tensors, and the dump of the network compiled with `opts` on `backend`
+/// (every stage tensor, the 12 predictions as `iter.pred.NN`, the final disparity), with
+/// the program's statistics.
+fn run_case2(
+    backend: &Backend,
+    opts: bicmp::graph::CompileOptions,
+) -> (
+    BTreeMap<String, RawTensor>,
+    BTreeMap<String, Tensor>,
+    bicmp::graph::ProgramStats,
+) {
+    let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
+    let w = Weights::seeded();
+    let model = Model::build(
+        &w,
+        80,
+        144,
+        &ModelOptions {
+            predictions: true,
+            dump: true,
+        },
+    )
+    .unwrap();
+    let mut runner = Runner::with_options(backend, model, opts).unwrap();
+    let out = runner.run(&inputs_from(&r)).unwrap();
+    assert_eq!(out.predictions.len(), 12);
+    let mut got = out.dump;
+    for (k, p) in out.predictions.iter().enumerate() {
+        got.insert(format!("iter.pred.{k:02}"), p.clone());
+    }
+    got.insert("output.disparity".into(), out.disparity.clone());
+    (r, got, runner.program.stats())
 }
 
 /// Case 2 on `backend`; `cpu_prepare: false`: the CPU backend's reference paths (direct
@@ -115,27 +159,8 @@ fn case2(backend: Backend, cpu_prepare: bool) {
 
 /// Case 2 compiled with `opts`; returns the program's statistics.
 fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::graph::ProgramStats {
-    let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
-    let w = Weights::seeded();
-    let model = Model::build(
-        &w,
-        80,
-        144,
-        &ModelOptions {
-            predictions: true,
-            dump: true,
-        },
-    )
-    .unwrap();
     let cpu_prepare = opts.cpu_prepare;
-    let mut runner = Runner::with_options(&backend, model, opts).unwrap();
-    let out = runner.run(&inputs_from(&r)).unwrap();
-    assert_eq!(out.predictions.len(), 12);
-    let mut got = out.dump;
-    for (k, p) in out.predictions.iter().enumerate() {
-        got.insert(format!("iter.pred.{k:02}"), p.clone());
-    }
-    got.insert("output.disparity".into(), out.disparity.clone());
+    let (r, got, stats) = run_case2(&backend, opts);
     let label = match (backend.is_gpu(), cpu_prepare) {
         (true, _) => "gpu",
         (false, true) => "cpu",
@@ -149,7 +174,7 @@ fn case2_with(backend: Backend, opts: bicmp::graph::CompileOptions) -> bicmp::gr
         backend.describe(),
         failures.join("\n")
     );
-    runner.program.stats()
+    stats
 }
 
 /// Case 2 on the GPU with a tuning cache that forces a configuration other than the
@@ -326,18 +351,6 @@ fn case2_f16_gpu_holds_the_measured_drift() {
     const F16_MEAN_PX: f64 = 0.025;
     const F16_MAX_PX: f64 = 0.1;
     const F16_STAGE_REL_L2: f64 = 2e-2;
-    let r = read_safetensors(&data("golden/case2.safetensors.zst")).unwrap();
-    let w = Weights::seeded();
-    let model = Model::build(
-        &w,
-        80,
-        144,
-        &ModelOptions {
-            predictions: true,
-            dump: true,
-        },
-    )
-    .unwrap();
     let opts = bicmp::graph::CompileOptions {
         kernels: bicmp::gpu::KernelPolicy {
             precision: bicmp::gpu::Precision::F16,
@@ -345,32 +358,11 @@ fn case2_f16_gpu_holds_the_measured_drift() {
         },
         ..Default::default()
     };
-    let mut runner = Runner::with_options(&b, model, opts).unwrap();
-    let out = runner.run(&inputs_from(&r)).unwrap();
-    let mut got = out.dump;
-    for (k, p) in out.predictions.iter().enumerate() {
-        got.insert(format!("iter.pred.{k:02}"), p.clone());
-    }
-    got.insert("output.disparity".into(), out.disparity.clone());
-    let mut failures = Vec::new();
-    let mut checked = 0;
-    for (name, want) in &r {
-        if name.starts_with("input.")
-            || name == "stage.fnet_V.fmap16_unused"
-            || NOT_OBSERVABLE.iter().any(|(n, _)| n == name)
-        {
-            continue;
-        }
-        let want = want.to_f32();
-        let Some(t) = got.get(name) else {
-            failures.push(format!("{name}: not produced"));
-            continue;
-        };
-        let d = diff(&t.data, &want.data);
-        let (mean, max) = abs_err(&t.data, &want.data);
-        let ok = if name == "output.disparity" {
-            d.non_finite == 0 && mean <= F16_MEAN_PX && max <= F16_MAX_PX
-        } else if name.starts_with("iter.pred.") {
+    let (r, got, _) = run_case2(&b, opts);
+    let failures = compare_with(&r, &got, |name, t, want| {
+        let d = diff(t, want);
+        let (mean, max) = abs_err(t, want);
+        let ok = if name == "output.disparity" || name.starts_with("iter.pred.") {
             d.non_finite == 0 && mean <= F16_MEAN_PX && max <= F16_MAX_PX
         } else {
             d.non_finite == 0 && d.rel_l2 <= F16_STAGE_REL_L2
@@ -382,14 +374,8 @@ fn case2_f16_gpu_holds_the_measured_drift() {
             d.max_abs_ref,
             if ok { "ok" } else { "FAIL" }
         );
-        if !ok {
-            failures.push(format!(
-                "{name}: {d}, mean |d| {mean:.3e}, max |d| {max:.3e}"
-            ));
-        }
-        checked += 1;
-    }
-    assert!(checked >= 100, "only {checked} reference tensors compared");
+        (!ok).then(|| format!("{name}: {d}, mean |d| {mean:.3e}, max |d| {max:.3e}"))
+    });
     assert!(
         failures.is_empty(),
         "f16 drift over the measured bounds:\n{}",
