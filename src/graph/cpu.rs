@@ -197,73 +197,64 @@ fn run_pooled(
             })
             && !matches!(prepared, Prep::Kept(p) if p.get(ni).is_some_and(Option::is_some))
             && !matches!(prepared, Prep::PerRun(gr) if gr.of[ni].is_some());
-        if in_place {
+        let outs = if in_place {
             let x = x0.expect("checked");
             let mut t = vals.remove(&x).expect("checked");
             live -= g.tensors[x.idx()].bytes();
-            {
-                let rest: Vec<&Tensor> = node.inputs[1..]
-                    .iter()
-                    .map(|&i| value_of(g, inputs, &vals, i))
-                    .collect();
-                node.op.cpu_in_place(&rest, &mut t);
-            }
-            node_seconds.push(t0.elapsed().as_secs_f64());
-            let o = node.outputs[0];
-            live += g.tensors[o.idx()].bytes();
-            vals.insert(o, t);
-            peak = peak.max(live);
-            if let Some(f) = observe.as_mut() {
-                f(ni, &[(o, &vals[&o])]);
-            }
-            free_last_uses(g, node, ni, &last, &mut vals, &mut live, &mut pool, peak);
-            continue;
-        }
-        let writes_all = node.op.cpu_writes_all();
-        let mut outs: Vec<Tensor> = node
-            .outputs
-            .iter()
-            .map(|&o| pool.take(g.shape(o), writes_all))
-            .collect();
-        // The new outputs count as live: keep live + pooled within the peak so far.
-        let out_bytes: u64 = node
-            .outputs
-            .iter()
-            .map(|&o| g.tensors[o.idx()].bytes())
-            .sum();
-        pool.trim(peak.saturating_sub(live + out_bytes));
-        {
-            let ins: Vec<&Tensor> = node
-                .inputs
+            let rest: Vec<&Tensor> = node.inputs[1..]
                 .iter()
                 .map(|&i| value_of(g, inputs, &vals, i))
                 .collect();
-            let p = match prepared {
-                Prep::Off => None,
-                Prep::Kept(p) => p.get(ni).cloned().flatten(),
-                Prep::PerRun(groups) => groups.of[ni].and_then(|k| {
-                    let p = made[k].get_or_insert_with(|| {
-                        let p = prepare(g, node);
-                        let b = p.as_ref().map_or(0, |p| node.op.cpu_prepared_bytes(p));
-                        prepared_live += b;
-                        prepared_peak = prepared_peak.max(prepared_live);
-                        p
-                    });
-                    p.clone()
-                }),
-            };
-            match &p {
-                Some(p) => node.op.cpu_prepared(&ins, p, &mut outs),
-                None => node.op.cpu(&ins, &mut outs),
-            }
-            if let Prep::PerRun(groups) = prepared {
-                if let Some(k) = groups.of[ni].filter(|&k| groups.last[k] == ni) {
-                    if let Some(Some(p)) = made[k].take() {
-                        prepared_live -= node.op.cpu_prepared_bytes(&p);
+            node.op.cpu_in_place(&rest, &mut t);
+            vec![t]
+        } else {
+            let writes_all = node.op.cpu_writes_all();
+            let mut outs: Vec<Tensor> = node
+                .outputs
+                .iter()
+                .map(|&o| pool.take(g.shape(o), writes_all))
+                .collect();
+            // The new outputs count as live: keep live + pooled within the peak so far.
+            let out_bytes: u64 = node
+                .outputs
+                .iter()
+                .map(|&o| g.tensors[o.idx()].bytes())
+                .sum();
+            pool.trim(peak.saturating_sub(live + out_bytes));
+            {
+                let ins: Vec<&Tensor> = node
+                    .inputs
+                    .iter()
+                    .map(|&i| value_of(g, inputs, &vals, i))
+                    .collect();
+                let p = match prepared {
+                    Prep::Off => None,
+                    Prep::Kept(p) => p.get(ni).cloned().flatten(),
+                    Prep::PerRun(groups) => groups.of[ni].and_then(|k| {
+                        let p = made[k].get_or_insert_with(|| {
+                            let p = prepare(g, node);
+                            let b = p.as_ref().map_or(0, |p| node.op.cpu_prepared_bytes(p));
+                            prepared_live += b;
+                            prepared_peak = prepared_peak.max(prepared_live);
+                            p
+                        });
+                        p.clone()
+                    }),
+                };
+                match &p {
+                    Some(p) => node.op.cpu_prepared(&ins, p, &mut outs),
+                    None => node.op.cpu(&ins, &mut outs),
+                }
+                if let Prep::PerRun(groups) = prepared {
+                    if let Some(k) = groups.of[ni].filter(|&k| groups.last[k] == ni) {
+                        if let Some(Some(p)) = made[k].take() {
+                            prepared_live -= node.op.cpu_prepared_bytes(&p);
+                        }
                     }
                 }
             }
-        }
+            outs
+        };
         node_seconds.push(t0.elapsed().as_secs_f64());
         for (&o, t) in node.outputs.iter().zip(outs) {
             live += g.tensors[o.idx()].bytes();
@@ -275,7 +266,23 @@ fn run_pooled(
                 node.outputs.iter().map(|&o| (o, &vals[&o])).collect();
             f(ni, &v);
         }
-        free_last_uses(g, node, ni, &last, &mut vals, &mut live, &mut pool, peak);
+        let mut done = Vec::new(); // an input read twice by this node ends once
+        for &t in node.inputs.iter().chain(&node.outputs) {
+            if last[t.idx()] != ni || done.contains(&t) {
+                continue;
+            }
+            done.push(t);
+            match g.tensors[t.idx()].kind {
+                TensorKind::Constant(_) => {}
+                TensorKind::Input => live -= g.tensors[t.idx()].bytes(),
+                TensorKind::Value => {
+                    if let Some(v) = vals.remove(&t) {
+                        live -= g.tensors[t.idx()].bytes();
+                        pool.put(v.data, peak.saturating_sub(live));
+                    }
+                }
+            }
+        }
     }
     Ok(CpuRun {
         values: vals,
@@ -299,37 +306,6 @@ fn value_of<'a>(
         TensorKind::Value => vals
             .get(&i)
             .expect("graph order: value read before it was produced"),
-    }
-}
-
-/// Free what node `ni` read or wrote for the last time (values go to the pool).
-#[allow(clippy::too_many_arguments)]
-fn free_last_uses(
-    g: &Graph,
-    node: &super::Node,
-    ni: usize,
-    last: &[usize],
-    vals: &mut HashMap<TensorId, Tensor>,
-    live: &mut u64,
-    pool: &mut Pool,
-    peak: u64,
-) {
-    let mut done = Vec::new(); // an input read twice by this node ends once
-    for &t in node.inputs.iter().chain(&node.outputs) {
-        if last[t.idx()] != ni || done.contains(&t) {
-            continue;
-        }
-        done.push(t);
-        match g.tensors[t.idx()].kind {
-            TensorKind::Constant(_) => {}
-            TensorKind::Input => *live -= g.tensors[t.idx()].bytes(),
-            TensorKind::Value => {
-                if let Some(v) = vals.remove(&t) {
-                    *live -= g.tensors[t.idx()].bytes();
-                    pool.put(v.data, peak.saturating_sub(*live));
-                }
-            }
-        }
     }
 }
 
@@ -563,39 +539,32 @@ mod tests {
         let mut rng = Rng::new(12);
         let shape = [1, 6, 9, 11];
         let bytes = 6 * 9 * 11 * 4;
-        let mut g = Graph::new();
-        let x = g.input("x", &shape);
         let wv = rng.tensor(&[6, 6, 3, 3], 0.2);
-        let w = g.constant("w", wv.clone());
-        let a = g.op1("a", Conv2d::new(1, 1), &[x, w]).unwrap();
-        let n = InstanceNorm::new(Act::Mish).with_residual();
-        let b = g.op1("b", n.clone(), &[a, x]).unwrap();
-        g.mark_output(b);
-        // the same, a's value also read after the norm (so not in place)
-        let mut g2 = Graph::new();
-        let x2 = g2.input("x", &shape);
-        let w2 = g2.constant("w", wv);
-        let a2 = g2.op1("a", Conv2d::new(1, 1), &[x2, w2]).unwrap();
-        let b2 = g2.op1("b", n, &[a2, x2]).unwrap();
-        let c2 = g2
-            .op1(
-                "c",
-                crate::ops::Binary::new(crate::ops::BinOp::Add),
-                &[b2, a2],
-            )
-            .unwrap();
-        g2.mark_output(b2);
-        g2.mark_output(c2);
         let xv = rng.tensor(&shape, 1.0);
-        let inputs = HashMap::from([(x, xv.clone())]);
-        let r = run(&g, &inputs, &Prep::Off, &[], None).unwrap();
-        let inputs2 = HashMap::from([(x2, xv)]);
-        let r2 = run(&g2, &inputs2, &Prep::Off, &[], None).unwrap();
-        assert_eq!(r.values[&b].data, r2.values[&b2].data);
+        // x -> a = conv(x) -> b = norm(a) + x; `read_again`: c = b + a reads a after the norm
+        let run_graph = |read_again: bool| {
+            let mut g = Graph::new();
+            let x = g.input("x", &shape);
+            let w = g.constant("w", wv.clone());
+            let a = g.op1("a", Conv2d::new(1, 1), &[x, w]).unwrap();
+            let n = InstanceNorm::new(Act::Mish).with_residual();
+            let b = g.op1("b", n, &[a, x]).unwrap();
+            g.mark_output(b);
+            if read_again {
+                let add = crate::ops::Binary::new(crate::ops::BinOp::Add);
+                let c = g.op1("c", add, &[b, a]).unwrap();
+                g.mark_output(c);
+            }
+            let r = run(&g, &HashMap::from([(x, xv.clone())]), &Prep::Off, &[], None).unwrap();
+            (r.values[&b].data.clone(), r.peak_bytes)
+        };
+        let (in_place, peak) = run_graph(false);
+        let (kept, peak_kept) = run_graph(true);
+        assert_eq!(in_place, kept);
         // live: x and a, then b over a's buffer (x read last by b: freed after)
-        assert_eq!(r.peak_bytes, 2 * bytes);
+        assert_eq!(peak, 2 * bytes);
         // live: x, a and b, then c
-        assert!(r2.peak_bytes >= 3 * bytes, "{}", r2.peak_bytes);
+        assert!(peak_kept >= 3 * bytes, "{peak_kept}");
     }
 
     #[test]
