@@ -64,15 +64,16 @@ impl ConvOp for Conv3d {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::gpu::KernelPolicy;
     use crate::graph::Op;
     use crate::ops::harness::{assert_near_f64, check_op, check_op_with, run_cpu, Case};
     use crate::Tensor;
 
-    /// Plain 9-loop convolution in f64: the oracle for the CPU path itself.
-    fn naive(x: &Tensor, w: &Tensor, s: usize, p: usize) -> Vec<f64> {
+    /// Plain 9-loop convolution in f64: the oracle for the CPU path itself (and for the
+    /// 3-D Winograd path, `winograd::exact`).
+    pub(crate) fn naive(x: &Tensor, w: &Tensor, s: usize, p: usize) -> Vec<f64> {
         let [n, cin, d, h, wd] = x.shape[..] else {
             panic!()
         };

@@ -1062,7 +1062,8 @@ mod exact {
         }
     }
 
-    /// `act(conv3d(x, w) + bias + res)` in f64, stride 1, padding `p` on every axis.
+    /// `act(conv3d(x, w) + bias + res)` in f64, stride 1, padding `p` on every axis: the
+    /// 3-D convolution's own oracle with the epilogue applied after it.
     fn naive3(
         x: &Tensor,
         w: &Tensor,
@@ -1071,49 +1072,13 @@ mod exact {
         res: Option<&[f32]>,
         act: Act,
     ) -> Vec<f64> {
-        let [n, cin, d, h, wd] = x.shape[..] else {
-            panic!()
-        };
-        let [cout, _, kd, kh, kw] = w.shape[..] else {
-            panic!()
-        };
-        let o = |i: usize, k: usize| i + 2 * p - k + 1;
-        let (od, oh, ow) = (o(d, kd), o(h, kh), o(wd, kw));
-        let at = |i: usize, k: usize, n: usize| (i + k).checked_sub(p).filter(|&v| v < n);
-        let mut y = vec![0f64; n * cout * od * oh * ow];
-        for b in 0..n {
-            for co in 0..cout {
-                for z in 0..od {
-                    for yy in 0..oh {
-                        for xx in 0..ow {
-                            let mut acc = bias.map_or(0.0, |b| b[co] as f64);
-                            for c in 0..cin {
-                                for a in 0..kd {
-                                    for u in 0..kh {
-                                        for v in 0..kw {
-                                            let (Some(iz), Some(iy), Some(ix)) =
-                                                (at(z, a, d), at(yy, u, h), at(xx, v, wd))
-                                            else {
-                                                continue;
-                                            };
-                                            let xi = (((b * cin + c) * d + iz) * h + iy) * wd + ix;
-                                            let wi = (((co * cin + c) * kd + a) * kh + u) * kw + v;
-                                            acc += x.data[xi] as f64 * w.data[wi] as f64;
-                                        }
-                                    }
-                                }
-                            }
-                            let i = (((b * cout + co) * od + z) * oh + yy) * ow + xx;
-                            if let Some(r) = res {
-                                acc += r[i] as f64;
-                            }
-                            y[i] = match act {
-                                Act::Relu => acc.max(0.0),
-                                _ => acc,
-                            };
-                        }
-                    }
-                }
+        let mut y = super::super::conv3d::tests::naive(x, w, 1, p);
+        let plane = y.len() / (x.shape[0] * w.shape[0]);
+        for (i, v) in y.iter_mut().enumerate() {
+            *v += bias.map_or(0.0, |b| b[(i / plane) % w.shape[0]] as f64);
+            *v += res.map_or(0.0, |r| r[i] as f64);
+            if act == Act::Relu {
+                *v = v.max(0.0);
             }
         }
         y
@@ -1162,9 +1127,10 @@ mod exact {
                             conv_planes(&g2, planes, &x.data, &ww, e, &mut y, block, isa);
                             let e = err(&y, &want);
                             assert!(
-                                e <= 1e-6,
+                                e <= tol(Kind::F2x2),
                                 "W {w} pad {p} epilogue {epi_on} block {block} {isa:?}: \
-                                 error {e:.2e} > 1e-6"
+                                 error {e:.2e} > {:.2e}",
+                                tol(Kind::F2x2)
                             );
                             match &first {
                                 None => first = Some(y),
@@ -1215,31 +1181,8 @@ mod exact {
             .constant(&[33, 32, 3, 3, 3], 0.1)
             .constant(&[33], 0.5)
             .input(&[1, 33, 5, 7, 9], 1.0);
-        let b = case.build(5).unwrap();
-        let mut p = b
-            .program(&crate::graph::Backend::Cpu, CompileOptions::default())
-            .unwrap();
-        p.run().unwrap();
-        let got = p.read(b.outputs[0]).unwrap();
-        let node = &b.graph.nodes[0];
-        let ins: Vec<Tensor> = node
-            .inputs
-            .iter()
-            .map(|&i| match &b.graph.tensors[i.idx()].kind {
-                crate::graph::TensorKind::Constant(c) => (**c).clone(),
-                _ => b.values.iter().find(|(id, _)| *id == i).unwrap().1.clone(),
-            })
-            .collect();
-        let refs: Vec<&Tensor> = ins.iter().collect();
-        let shapes: Vec<&[usize]> = ins.iter().map(|t| t.shape.as_slice()).collect();
-        let consts = [None, Some(&ins[1]), Some(&ins[2]), None];
-        let pr = op
-            .cpu_prepare(&consts, &shapes)
-            .expect("a 32 -> 33 3x3x3 layer");
-        let mut out = vec![Tensor::zeros(&got.shape)];
-        op.cpu_prepared(&refs, &pr, &mut out);
-        assert_eq!(got.data, out[0].data);
-        let direct = run_cpu(&op, &refs);
+        let (got, direct, by_hand) = compiled_direct_by_hand(&op, case, true);
+        assert_eq!(got.data, by_hand.expect("a 32 -> 33 3x3x3 layer").data);
         assert_ne!(
             got.data, direct.data,
             "the Winograd path gave the direct bits"
@@ -1364,6 +1307,51 @@ mod exact {
         );
     }
 
+    /// The one-node program `case` of `op` compiled for the CPU with `prepare`: its output,
+    /// the op's direct run, and the op's own prepare + prepared run (`None` where it prepares
+    /// nothing), all on the program's inputs.
+    fn compiled_direct_by_hand<O: Op + Clone + 'static>(
+        op: &O,
+        case: Case,
+        prepare: bool,
+    ) -> (Tensor, Tensor, Option<Tensor>) {
+        let b = case.build(3).unwrap();
+        let opts = CompileOptions {
+            cpu_prepare: prepare,
+            ..Default::default()
+        };
+        let mut p = b.program(&crate::graph::Backend::Cpu, opts).unwrap();
+        p.run().unwrap();
+        let got = p.read(b.outputs[0]).unwrap();
+        // the same inputs by hand
+        let node = &b.graph.nodes[0];
+        let (ins, is_const): (Vec<Tensor>, Vec<bool>) = node
+            .inputs
+            .iter()
+            .map(|&i| match &b.graph.tensors[i.idx()].kind {
+                crate::graph::TensorKind::Constant(c) => ((**c).clone(), true),
+                _ => (
+                    b.values.iter().find(|(id, _)| *id == i).unwrap().1.clone(),
+                    false,
+                ),
+            })
+            .unzip();
+        let refs: Vec<&Tensor> = ins.iter().collect();
+        let direct = run_cpu(op, &refs);
+        let shapes: Vec<&[usize]> = ins.iter().map(|t| t.shape.as_slice()).collect();
+        let consts: Vec<Option<&Tensor>> = ins
+            .iter()
+            .zip(&is_const)
+            .map(|(t, &c)| c.then_some(t))
+            .collect();
+        let by_hand = op.cpu_prepare(&consts, &shapes).map(|pr| {
+            let mut out = vec![Tensor::zeros(&got.shape)];
+            op.cpu_prepared(&refs, &pr, &mut out);
+            out.remove(0)
+        });
+        (got, direct, by_hand)
+    }
+
     /// A compiled CPU program runs the prepared (transformed) weights: bit for bit the op's
     /// own prepare + prepared run, and not the direct path's bits; with `cpu_prepare: false`
     /// (and for a strided layer either way) bit for bit the direct path.
@@ -1374,34 +1362,7 @@ mod exact {
                 .input(&[2, 64, 11, 9], 1.0)
                 .constant(w, 0.3)
                 .constant(&[w[0]], 0.5);
-            let b = case.build(3).unwrap();
-            let opts = CompileOptions {
-                cpu_prepare: prepare,
-                ..Default::default()
-            };
-            let mut p = b.program(&crate::graph::Backend::Cpu, opts).unwrap();
-            p.run().unwrap();
-            let got = p.read(b.outputs[0]).unwrap();
-            // the same inputs by hand
-            let node = &b.graph.nodes[0];
-            let ins: Vec<Tensor> = node
-                .inputs
-                .iter()
-                .map(|&i| match &b.graph.tensors[i.idx()].kind {
-                    crate::graph::TensorKind::Constant(c) => (**c).clone(),
-                    _ => b.values.iter().find(|(id, _)| *id == i).unwrap().1.clone(),
-                })
-                .collect();
-            let refs: Vec<&Tensor> = ins.iter().collect();
-            let direct = run_cpu(&op, &refs);
-            let shapes: Vec<&[usize]> = ins.iter().map(|t| t.shape.as_slice()).collect();
-            let consts = [None, Some(&ins[1]), Some(&ins[2])];
-            let by_hand = op.cpu_prepare(&consts, &shapes).map(|pr| {
-                let mut out = vec![Tensor::zeros(&got.shape)];
-                op.cpu_prepared(&refs, &pr, &mut out);
-                out.remove(0)
-            });
-            (got, direct, by_hand)
+            compiled_direct_by_hand(&op, case, prepare)
         };
         let op = Conv2d::new(1, 1).with_bias().act(Act::Relu);
         let (got, direct, by_hand) = run(op.clone(), &[65, 64, 3, 3], true);
