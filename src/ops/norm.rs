@@ -187,32 +187,18 @@ impl InstanceNorm {
                 #[inline(always)]
                 || {
                     let rp = res.map(|r| &r[p * hw..(p + 1) * hw]);
-                    let xp = match x {
-                        Some(x) => &x.data[p * hw..(p + 1) * hw],
-                        None => {
-                            // in place: the plane's statistics, then the plane rewritten
-                            let st = plane_stats(y);
-                            return match act {
-                                Act::None => apply_in_place(y, rp, st, |v| v),
-                                Act::Relu => apply_in_place(y, rp, st, |v| v.max(0.0)),
-                                Act::LeakyRelu(a) => {
-                                    apply_in_place(y, rp, st, |v| if v >= 0.0 { v } else { v * a })
-                                }
-                                Act::Mish => apply_in_place(y, rp, st, |v| Act::Mish.apply(v)),
-                                _ => apply_in_place(y, rp, st, |v| act.apply(v)),
-                            };
-                        }
-                    };
-                    let st = plane_stats(xp);
+                    // None: in place, the plane's statistics read before it is rewritten
+                    let xp = x.map(|x| &x.data[p * hw..(p + 1) * hw]);
+                    let st = plane_stats(xp.unwrap_or(y));
                     // One pass: normalise, + residual, activation; the activation chosen
-                    // once outside the loop so the piecewise-linear ones vectorise.
+                    // once outside the loop (a constant one: its match folds) so the loop
+                    // vectorises.
                     match act {
                         Act::None => apply_plane(y, xp, rp, st, |v| v),
                         Act::Relu => apply_plane(y, xp, rp, st, |v| v.max(0.0)),
                         Act::LeakyRelu(a) => {
                             apply_plane(y, xp, rp, st, |v| if v >= 0.0 { v } else { v * a })
                         }
-                        // a constant activation: its match folds and the loop vectorises
                         Act::Mish => apply_plane(y, xp, rp, st, |v| Act::Mish.apply(v)),
                         _ => apply_plane(y, xp, rp, st, |v| act.apply(v)),
                     }
@@ -222,46 +208,36 @@ impl InstanceNorm {
     }
 }
 
-/// `y = act(f32((x - mean) * rstd) + residual)` over one plane, in one pass.
+/// `y = act(f32((x - mean) * rstd) + residual)` over one plane, in one pass; `x` `None`: `y`
+/// holds the plane's input (in place, the same operations, so the same bits).
 #[inline(always)]
 fn apply_plane(
     y: &mut [f32],
-    x: &[f32],
+    x: Option<&[f32]>,
     res: Option<&[f32]>,
     (mean, rstd): (f64, f64),
     act: impl Fn(f32) -> f32,
 ) {
-    match res {
-        Some(r) => {
+    let f = |xv: f32| ((xv as f64 - mean) * rstd) as f32;
+    match (x, res) {
+        (Some(x), Some(r)) => {
             for ((v, &xv), &rv) in y.iter_mut().zip(x).zip(r) {
-                *v = act(((xv as f64 - mean) * rstd) as f32 + rv);
+                *v = act(f(xv) + rv);
             }
         }
-        None => {
+        (Some(x), None) => {
             for (v, &xv) in y.iter_mut().zip(x) {
-                *v = act(((xv as f64 - mean) * rstd) as f32);
+                *v = act(f(xv));
             }
         }
-    }
-}
-
-/// [`apply_plane`] with `y` holding the plane's input: the same operations, so the same bits.
-#[inline(always)]
-fn apply_in_place(
-    y: &mut [f32],
-    res: Option<&[f32]>,
-    (mean, rstd): (f64, f64),
-    act: impl Fn(f32) -> f32,
-) {
-    match res {
-        Some(r) => {
+        (None, Some(r)) => {
             for (v, &rv) in y.iter_mut().zip(r) {
-                *v = act(((*v as f64 - mean) * rstd) as f32 + rv);
+                *v = act(f(*v) + rv);
             }
         }
-        None => {
+        (None, None) => {
             for v in y.iter_mut() {
-                *v = act(((*v as f64 - mean) * rstd) as f32);
+                *v = act(f(*v));
             }
         }
     }
