@@ -79,18 +79,26 @@ pub fn cpu_digests_apply() -> bool {
 
 /// Write [`CPU_NUMERICS`] over the recorded version `old` in reference.json.
 fn record_numerics(old: u64) {
+    edit_reference(|text| {
+        let from = format!("\"cpu_numerics\": {old}");
+        if let Some(i) = text.find(&from) {
+            text.replace_range(
+                i..i + from.len(),
+                &format!("\"cpu_numerics\": {CPU_NUMERICS}"),
+            );
+            eprintln!("recorded machine.cpu_numerics = {CPU_NUMERICS}");
+        }
+    })
+}
+
+/// Edit reference.json's text in place, one edit at a time (tests run in parallel threads).
+fn edit_reference(edit: impl FnOnce(&mut String)) {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pipeline/reference.json");
-    let text = std::fs::read_to_string(&p).unwrap();
-    let (from, to) = (
-        format!("\"cpu_numerics\": {old}"),
-        format!("\"cpu_numerics\": {CPU_NUMERICS}"),
-    );
-    if text.contains(&from) {
-        std::fs::write(&p, text.replacen(&from, &to, 1)).unwrap();
-        eprintln!("recorded machine.cpu_numerics = {CPU_NUMERICS}");
-    }
+    let mut text = std::fs::read_to_string(&p).unwrap();
+    edit(&mut text);
+    std::fs::write(&p, text).unwrap();
 }
 
 /// The digests apply to this GPU backend (lavapipe of the recorded version on the recorded
@@ -155,20 +163,17 @@ pub fn record(set: &str, key: &str, old: &str, new: &str) -> bool {
     if std::env::var_os("BICMP_RECORD_DIGESTS").is_none() {
         return false;
     }
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _g = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/pipeline/reference.json");
-    let mut text = std::fs::read_to_string(&p).unwrap();
-    let at = text
-        .find(&format!("\"{set}\": {{"))
-        .unwrap_or_else(|| panic!("reference.json: no object {set}"));
-    let entry = format!("\"{key}\": \"{old}\"");
-    let i = at
-        + text[at..]
-            .find(&entry)
-            .unwrap_or_else(|| panic!("reference.json: no {entry} in {set}"));
-    text.replace_range(i..i + entry.len(), &format!("\"{key}\": \"{new}\""));
-    std::fs::write(&p, text).unwrap();
+    edit_reference(|text| {
+        let at = text
+            .find(&format!("\"{set}\": {{"))
+            .unwrap_or_else(|| panic!("reference.json: no object {set}"));
+        let entry = format!("\"{key}\": \"{old}\"");
+        let i = at
+            + text[at..]
+                .find(&entry)
+                .unwrap_or_else(|| panic!("reference.json: no {entry} in {set}"));
+        text.replace_range(i..i + entry.len(), &format!("\"{key}\": \"{new}\""));
+    });
     eprintln!("recorded {set}.{key} = {new}");
     true
 }
