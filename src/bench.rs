@@ -518,6 +518,31 @@ pub fn plan_model(
                 fmt_bytes(r.constant_bytes),
                 fmt_bytes(model.graph.constant_bytes())
             );
+            // The same plan with every concatenation input copied (before/after).
+            let copied = plan_report(
+                gpu,
+                g,
+                &CompileOptions {
+                    concat_in_place: false,
+                    ..opts.clone()
+                },
+            )?;
+            println!(
+                "  concatenations: {} inputs written in place by their producers: {} dispatches, activation traffic {} (every input copied: {} dispatches, {}); plan {} against {} (live peak {} against {}; {} conflicting pairs against {}, plan without them {} against {})",
+                r.in_place_values,
+                r.dispatches,
+                fmt_bytes(r.traffic_bytes),
+                copied.dispatches,
+                fmt_bytes(copied.traffic_bytes),
+                fmt_bytes(r.plan_bytes),
+                fmt_bytes(copied.plan_bytes),
+                fmt_bytes(r.live_peak_bytes),
+                fmt_bytes(copied.live_peak_bytes),
+                r.conflicts,
+                copied.conflicts,
+                fmt_bytes(r.plan_without_conflicts_bytes),
+                fmt_bytes(copied.plan_without_conflicts_bytes)
+            );
             // The largest values live at the peak of each block of the network.
             let live = r.live_by_step();
             let mut blocks: Vec<(&str, usize)> = Vec::new(); // (block, step of its peak)

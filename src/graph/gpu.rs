@@ -14,7 +14,9 @@
 //! tests) every value gets its own buffer, followed by guard words when `guard` is set.
 
 use super::debug::guard_bytes;
-use super::plan::{self, binding_bytes, owner_name, Interval, Lifetimes, MemoryPlan, PlanLimits};
+use super::plan::{
+    self, binding_bytes, owner_name, Interval, Lifetimes, MemoryPlan, Placement, PlanLimits,
+};
 use super::record::{conflicts, record};
 use super::{BufRef, CompileOptions, Graph, TensorId};
 use crate::error::Result;
@@ -49,6 +51,10 @@ pub struct GpuStats {
     /// All buffers: arenas, constants and the dummy.
     pub buffers: usize,
     pub dispatches: usize,
+    /// Bytes of activations the nodes read and write per run (see [`PlanReport::traffic_bytes`]).
+    pub traffic_bytes: u64,
+    /// Values placed inside another (concatenation inputs their producers write in place).
+    pub in_place_values: usize,
     pub pipelines: usize,
     /// Distinct convolution shapes dispatched, and how many of them a tuned configuration
     /// (`CompileOptions::tuning`) served.
@@ -83,7 +89,9 @@ pub struct GpuProgram {
     pub stats: GpuStats,
 }
 
-/// The memory plan of `lt` within the adapter's limits (see the module docs).
+/// The memory plan of `lt` within the adapter's limits (see the module docs). The values that
+/// lie inside another ([`Lifetimes::within`]) are placed at their offset in it; `conflicts`
+/// are pairs of planned values (roots).
 pub(super) fn memory_plan(
     limits: &wgpu::Limits,
     g: &Graph,
@@ -91,18 +99,48 @@ pub(super) fn memory_plan(
     conflicts: &[(usize, usize)],
     opts: &CompileOptions,
 ) -> Result<(MemoryPlan, PlanLimits)> {
-    let padded: Vec<Interval> = lt
-        .intervals
+    // The values planned on their own, renumbered 0.. for the planner.
+    let roots: Vec<usize> = (0..lt.intervals.len())
+        .filter(|&v| lt.within[v].is_none())
+        .collect();
+    let mut index = vec![usize::MAX; lt.intervals.len()];
+    for (c, &v) in roots.iter().enumerate() {
+        index[v] = c;
+    }
+    let padded: Vec<Interval> = roots
         .iter()
-        .map(|v| Interval {
-            bytes: binding_bytes(v.bytes),
-            ..*v
+        .map(|&v| Interval {
+            bytes: binding_bytes(lt.intervals[v].bytes),
+            ..lt.intervals[v]
         })
         .collect();
+    let conflicts: Vec<(usize, usize)> = conflicts
+        .iter()
+        .map(|&(a, b)| (index[a], index[b]))
+        .collect();
+    if conflicts
+        .iter()
+        .any(|&(a, b)| a == usize::MAX || b == usize::MAX)
+    {
+        bail!("internal: a conflict names a value that lies inside another");
+    }
     let align = (limits.min_storage_buffer_offset_alignment as u64).max(16);
+    let expand = |mp: MemoryPlan| MemoryPlan {
+        place: (0..lt.intervals.len())
+            .map(|v| {
+                let (r, off) = lt.root(v);
+                let p = mp.place[index[r]];
+                Placement {
+                    arena: p.arena,
+                    offset: p.offset + off,
+                }
+            })
+            .collect(),
+        arena_bytes: mp.arena_bytes,
+    };
     if !opts.reuse {
         return Ok((
-            plan::separate(&padded),
+            expand(plan::separate(&padded)),
             PlanLimits {
                 align,
                 max_arena: u64::MAX,
@@ -122,18 +160,25 @@ pub(super) fn memory_plan(
         align,
         max_arena: cap,
     };
-    let mp = plan::plan(&padded, conflicts, pl).map_err(|plan::TooLarge(i)| {
+    let mp = plan::plan(&padded, &conflicts, pl).map_err(|plan::TooLarge(i)| {
         err!(
             "{} of {} does not fit in an activation buffer of at most {} (max buffer size {})",
-            owner_name(g, lt.owner[i]),
-            fmt_bytes(lt.intervals[i].bytes),
+            owner_name(g, lt.owner[roots[i]]),
+            fmt_bytes(padded[i].bytes),
             fmt_bytes(cap),
             fmt_bytes(limits.max_buffer_size)
         )
     })?;
-    plan::verify(&padded, conflicts, &mp, pl)
+    plan::verify(&padded, &conflicts, &mp, pl)
         .map_err(|e| err!("internal: bad memory plan: {e}"))?;
-    Ok((mp, pl))
+    Ok((expand(mp), pl))
+}
+
+/// Whether a compile with `opts` on an adapter with `limits` places concatenation inputs in
+/// place, and at which alignment ([`plan::lifetimes_in_place`]).
+pub(super) fn in_place_align(limits: &wgpu::Limits, opts: &CompileOptions) -> Option<u64> {
+    (opts.reuse && opts.concat_in_place)
+        .then(|| (limits.min_storage_buffer_offset_alignment as u64).max(16))
 }
 
 impl GpuProgram {
@@ -141,7 +186,7 @@ impl GpuProgram {
     /// `opts.keep` stay readable after a run, like the graph outputs.
     pub fn compile(gpu: Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<GpuProgram> {
         // 1. Lifetimes, dispatches (with value indices as buffer handles), the memory plan.
-        let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
+        let lt = super::record::lifetimes_for(&gpu, g, opts)?;
         let nv = lt.intervals.len();
         let rec = record(&gpu, g, &lt, opts, true)?;
         let convs = super::record::distinct_convs(&rec.convs);
@@ -250,11 +295,13 @@ impl GpuProgram {
         }
         let stats = GpuStats {
             activation_bytes: mp.total_bytes(),
-            live_peak_bytes: plan::live_peak(&lt.intervals),
+            live_peak_bytes: plan::live_peak(&lt.planned_intervals()),
             constant_bytes: rec.constant_bytes,
             arenas: n_arenas,
             buffers: buffers.len(),
             dispatches: steps.len(),
+            traffic_bytes: rec.traffic,
+            in_place_values: lt.in_place_count(),
             pipelines: gpu.pipeline_count(),
             conv_shapes: convs.len(),
             conv_shapes_tuned: convs.iter().filter(|c| c.1).count(),

@@ -152,6 +152,10 @@ pub struct GpuIo {
     pub inputs: Vec<GpuTensor>,
     pub outputs: Vec<GpuTensor>,
     pub scratch: Vec<BufRef>,
+    /// Per input: whether it already lies in its place inside output 0, written there by its
+    /// producer (a concatenation's input placed in place by the memory plan, see
+    /// [`Op::gpu_concat_axis`]); such an input needs no copy. False for every other op.
+    pub in_place: Vec<bool>,
 }
 
 /// One operation kind. Implementations live in `src/ops/`, one file each, holding the shape
@@ -187,6 +191,13 @@ pub trait Op: Send + Sync + std::fmt::Debug {
         let mut out = vec![Tensor::zeros(&x.shape)];
         self.cpu(&ins, &mut out);
         *io = out.remove(0);
+    }
+    /// GPU memory plan: `Some(axis)` when output 0 is the inputs laid end to end along `axis`
+    /// (a concatenation). The plan may then place an input inside the output, so that its
+    /// producer writes it in place ([`plan::lifetimes_in_place`]); the op's [`Op::gpu`] copies
+    /// only the inputs whose [`GpuIo::in_place`] is false. Default `None`.
+    fn gpu_concat_axis(&self) -> Option<usize> {
+        None
     }
     /// Record the GPU dispatches of this op.
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()>;

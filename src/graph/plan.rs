@@ -319,6 +319,12 @@ pub struct PlanReport {
     pub values: Vec<(String, Interval)>,
     /// Dispatches of one forward pass.
     pub dispatches: usize,
+    /// Bytes of activations the nodes read and write in one forward pass (each distinct value
+    /// input once per node, each output once; a concatenation only what it copies).
+    pub traffic_bytes: u64,
+    /// Values placed inside another (concatenation inputs written in place); their entries
+    /// in `values` count 0 bytes.
+    pub in_place_values: usize,
     /// Bytes of the constants as uploaded (in the layouts the ops ask for).
     pub constant_bytes: u64,
     /// Bytes of all activation buffers of the plan.
@@ -381,11 +387,124 @@ pub struct Lifetimes {
     pub owner: Vec<Owner>,
     /// Per node: the interval indices of its scratch buffers.
     pub scratch_of: Vec<Vec<usize>>,
+    /// Per value: `Some((root, offset))` when it lies inside another value, at byte `offset`
+    /// of value `root` (a concatenation's input written in place by its producer,
+    /// [`lifetimes_in_place`]); the root is planned in its stead and lives from the first
+    /// write of any value inside it to the last read of any. `None`: planned on its own.
+    pub within: Vec<Option<(usize, u64)>>,
+    /// Per graph tensor: `Some((tensor, offset))` when it lies at byte `offset` of that
+    /// (concatenation output) tensor, one level up.
+    pub parent: Vec<Option<(usize, u64)>>,
 }
 
-/// The values of `g` and their lifetimes. A value over `max_bind` bytes (the adapter's max
-/// storage binding size) is refused with a message naming it, its size and the limit.
+impl Lifetimes {
+    /// The value planned in the stead of value `v` and `v`'s byte offset in it (`(v, 0)` for
+    /// a value planned on its own).
+    pub fn root(&self, v: usize) -> (usize, u64) {
+        self.within[v].unwrap_or((v, 0))
+    }
+
+    /// The intervals with the values that lie inside another counted as 0 bytes (their bytes
+    /// are their root's): what the live bytes and the plan are made of.
+    pub fn planned_intervals(&self) -> Vec<Interval> {
+        planned(&self.intervals, &self.within)
+    }
+
+    /// How many values lie inside another.
+    pub fn in_place_count(&self) -> usize {
+        self.within.iter().filter(|w| w.is_some()).count()
+    }
+}
+
+/// The values of `g` and their lifetimes, every value planned on its own. A value over
+/// `max_bind` bytes (the adapter's max storage binding size) is refused with a message naming
+/// it, its size and the limit.
 pub fn lifetimes(g: &Graph, keep: &[TensorId], max_bind: u64) -> crate::Result<Lifetimes> {
+    lifetimes_in_place(g, keep, max_bind, None, &mut |_| Ok(0))
+}
+
+/// Which concatenation inputs lie inside their concatenation's output
+/// (`parent[t] = Some((output, byte offset))`, see [`lifetimes_in_place`]).
+fn concat_parents(g: &Graph, align: u64) -> Vec<Option<(usize, u64)>> {
+    let mut parent: Vec<Option<(usize, u64)>> = vec![None; g.tensors.len()];
+    for n in &g.nodes {
+        let Some(axis) = n.op.gpu_concat_axis() else {
+            continue;
+        };
+        let Some(&out) = n.outputs.first() else {
+            continue;
+        };
+        let o = &g.tensors[out.idx()];
+        if axis >= o.shape.len() || o.shape[..axis].iter().product::<usize>() != 1 {
+            continue; // the inputs are interleaved rows of the output, not blocks
+        }
+        let inner: usize = o.shape[axis + 1..].iter().product();
+        let mut before = 0usize;
+        for (k, &i) in n.inputs.iter().enumerate() {
+            let t = &g.tensors[i.idx()];
+            let offset = (before * inner) as u64 * o.dtype.size();
+            before += t.shape.get(axis).copied().unwrap_or(0);
+            let fits = matches!(t.kind, TensorKind::Value)
+                && t.dtype == o.dtype
+                && i != out
+                && parent[i.idx()].is_none()
+                && !n.inputs[..k].contains(&i)
+                && offset % align.max(1) == 0;
+            if fits {
+                parent[i.idx()] = Some((out.idx(), offset));
+            }
+        }
+    }
+    // A node may not read a value of the same memory as one it writes (WebGPU forbids one
+    // buffer bound read-only and read-write in a dispatch, and the value read would be
+    // overwritten in place): such an input leaves its concatenation (it is then copied).
+    let root = |parent: &[Option<(usize, u64)>], mut t: usize| {
+        while let Some((p, _)) = parent[t] {
+            t = p;
+        }
+        t
+    };
+    loop {
+        let mut changed = false;
+        for n in &g.nodes {
+            for &o in &n.outputs {
+                let ro = root(&parent, o.idx());
+                for &i in &n.inputs {
+                    let placed_by_n = parent[i.idx()].is_some_and(|(p, _)| p == o.idx());
+                    if placed_by_n || root(&parent, i.idx()) != ro {
+                        continue;
+                    }
+                    if parent[i.idx()].is_some() {
+                        parent[i.idx()] = None;
+                        changed = true;
+                    } else if parent[o.idx()].is_some() {
+                        parent[o.idx()] = None;
+                        changed = true;
+                    }
+                }
+            }
+        }
+        if !changed {
+            break;
+        }
+    }
+    parent
+}
+
+/// [`lifetimes`], with concatenation inputs placed in place where `in_place_align` is given:
+/// an input of a concatenation along an axis with only 1s before it (a block of the output)
+/// that a node produces, of the output's dtype, used by no other concatenation, at a byte
+/// offset that is a multiple of `in_place_align` (the adapter's storage offset alignment), is
+/// a range of the output's memory: its producer writes it there, the concatenation copies
+/// only the other inputs. Not where the node writing a range would read another range of the
+/// same memory (then that input is copied). Nested concatenations nest.
+pub fn lifetimes_in_place(
+    g: &Graph,
+    keep: &[TensorId],
+    max_bind: u64,
+    in_place_align: Option<u64>,
+    cost: &mut dyn FnMut(&Lifetimes) -> crate::Result<u64>,
+) -> crate::Result<Lifetimes> {
     let last = super::cpu::last_uses(g, keep);
     let end = g.nodes.len() + 1;
     let mut iv: Vec<Interval> = Vec::new();
@@ -439,16 +558,258 @@ pub fn lifetimes(g: &Graph, keep: &[TensorId], max_bind: u64) -> crate::Result<L
             owner.push(Owner::Scratch { node: ni, k });
         }
     }
-    Ok(Lifetimes {
-        intervals: iv,
+    let mut value_of = vec![usize::MAX; g.tensors.len()];
+    for (k, o) in owner.iter().enumerate() {
+        if let Owner::Tensor(t) = o {
+            value_of[*t] = k;
+        }
+    }
+    let mut lt = Lifetimes {
+        intervals: iv.clone(),
         owner,
         scratch_of,
-    })
+        within: vec![None; iv.len()],
+        parent: vec![None; g.tensors.len()],
+    };
+    if let Some(align) = in_place_align {
+        // Greedy, in graph order, each concatenation's latest-written inputs first: an input
+        // goes in place when that does not make the plan (`cost`) larger. An input written
+        // long before the others (a skip connection) would hold the whole output's memory
+        // from then on, and a larger value bound with others in one dispatch narrows the
+        // arenas it may share: such an input is copied instead.
+        let candidates = concat_parents(g, align);
+        let mut best = cost(&lt)?;
+        for n in g.nodes.iter().filter(|n| n.op.gpu_concat_axis().is_some()) {
+            let Some(out) = n.outputs.first().map(|o| o.idx()) else {
+                continue;
+            };
+            let mut kids: Vec<usize> = n
+                .inputs
+                .iter()
+                .map(|i| i.idx())
+                .filter(|&t| candidates[t].is_some_and(|(p, _)| p == out))
+                .collect();
+            kids.dedup();
+            kids.sort_by_key(|&t| std::cmp::Reverse(iv[value_of[t]].first));
+            for t in kids {
+                let mut trial = Lifetimes {
+                    intervals: Vec::new(),
+                    owner: lt.owner.clone(),
+                    scratch_of: lt.scratch_of.clone(),
+                    within: Vec::new(),
+                    parent: lt.parent.clone(),
+                };
+                trial.parent[t] = candidates[t];
+                (trial.within, trial.intervals) = nest(g, &trial.parent, &value_of, &iv)?;
+                let c = cost(&trial)?;
+                if c <= best {
+                    (lt, best) = (trial, c);
+                }
+            }
+        }
+    }
+    Ok(lt)
+}
+
+/// The intervals `iv` with values counted 0 bytes where `within` puts them inside another.
+fn planned(iv: &[Interval], within: &[Option<(usize, u64)>]) -> Vec<Interval> {
+    iv.iter()
+        .zip(within)
+        .map(|(v, w)| Interval {
+            bytes: if w.is_some() { 0 } else { v.bytes },
+            ..*v
+        })
+        .collect()
+}
+
+/// The values inside others under the tensor links `parent` (see [`Lifetimes::within`]) and
+/// the intervals with every root's lifetime extended over those of the values inside it.
+#[allow(clippy::type_complexity)]
+fn nest(
+    g: &Graph,
+    parent: &[Option<(usize, u64)>],
+    value_of: &[usize],
+    iv: &[Interval],
+) -> crate::Result<(Vec<Option<(usize, u64)>>, Vec<Interval>)> {
+    let mut out = iv.to_vec();
+    let mut within: Vec<Option<(usize, u64)>> = vec![None; iv.len()];
+    for t in 0..g.tensors.len() {
+        let (mut r, mut off) = (t, 0u64);
+        while let Some((p, o)) = parent[r] {
+            r = p;
+            off += o;
+        }
+        if r == t {
+            continue;
+        }
+        let (v, rv) = (value_of[t], value_of[r]);
+        if v == usize::MAX || rv == usize::MAX {
+            bail!(
+                "internal: in-place tensor '{}' or '{}' is not a value",
+                g.tensors[t].name,
+                g.tensors[r].name
+            );
+        }
+        within[v] = Some((rv, off));
+        out[rv].first = out[rv].first.min(iv[v].first);
+        out[rv].last = out[rv].last.max(iv[v].last);
+    }
+    Ok((within, out))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A graph with each rule of concat_parents at work; 4x8 planes (128 B per channel).
+    fn concat_graph() -> (Graph, Vec<(&'static str, TensorId)>) {
+        use crate::ops::concat::Concat;
+        use crate::ops::elementwise::{BinOp, Binary, Unary};
+        use crate::ops::Act;
+        let mut g = Graph::new();
+        let x = g.input("x", &[1, 3, 4, 8]);
+        let y = g.input("y", &[1, 2, 4, 8]);
+        let z = g.input("z", &[1, 1, 5, 7]);
+        let cat = Concat { axis: 1 };
+        // Exact ops only (the GPU gives the CPU's bits).
+        let a = g.op1("a", Unary(Act::Relu), &[x]).unwrap();
+        // b's producer reads a: a may not lie in the memory b is written to.
+        let b = g.op1("b", Binary::new(BinOp::Add), &[a, a]).unwrap();
+        let ab = g.op1("ab", cat.clone(), &[a, b]).unwrap();
+        let c = g.op1("c", Binary::new(BinOp::Mul), &[y, y]).unwrap();
+        // Nested: ab and c inside abc.
+        let abc = g.op1("abc", cat.clone(), &[ab, c]).unwrap();
+        // c is already inside abc, and an input twice is copied twice.
+        let dup = g.op1("dup", cat.clone(), &[c, c]).unwrap();
+        // u2 would start at byte 140: not aligned.
+        let u1 = g.op1("u1", Unary(Act::Relu), &[z]).unwrap();
+        let u2 = g.op1("u2", Binary::new(BinOp::Sub), &[z, u1]).unwrap();
+        let uu = g.op1("uu", cat.clone(), &[u1, u2]).unwrap();
+        // A graph input is never written in place; on a batch of 2 the inputs interleave.
+        let xa = g.op1("xa", cat.clone(), &[x, a]).unwrap();
+        let w = g.input("w", &[2, 1, 4, 8]);
+        let w1 = g.op1("w1", Unary(Act::Relu), &[w]).unwrap();
+        let ww = g.op1("ww", cat, &[w1, w]).unwrap();
+        for t in [abc, dup, uu, xa, ww] {
+            g.mark_output(t);
+        }
+        let named = vec![
+            ("a", a),
+            ("b", b),
+            ("ab", ab),
+            ("c", c),
+            ("u1", u1),
+            ("u2", u2),
+            ("w1", w1),
+            ("x", x),
+        ];
+        (g, named)
+    }
+
+    #[test]
+    fn concat_inputs_in_place_give_the_cpu_bits_on_the_gpu() {
+        use crate::graph::{Backend, CompileOptions, Program};
+        use crate::tensor::Tensor;
+        let Some(gpu) = crate::ops::harness::test_gpu() else {
+            return;
+        };
+        let (g, named) = concat_graph();
+        let g = std::sync::Arc::new(g);
+        let keep: Vec<TensorId> = named.iter().map(|e| e.1).collect();
+        let mut rng = crate::ops::Rng::new(crate::ops::harness::test_seed());
+        let inputs: Vec<(TensorId, Tensor)> = g
+            .input_ids()
+            .into_iter()
+            .map(|i| {
+                let s = g.shape(i).to_vec();
+                let n = s.iter().product();
+                (
+                    i,
+                    Tensor::new(&s, (0..n).map(|_| rng.sym(2.0)).collect()).unwrap(),
+                )
+            })
+            .collect();
+        let run = |b: &Backend, in_place: bool| {
+            let opts = CompileOptions {
+                keep: keep.clone(),
+                concat_in_place: in_place,
+                ..Default::default()
+            };
+            let mut p = Program::compile(b, g.clone(), opts).unwrap();
+            for (i, t) in &inputs {
+                p.set_input(*i, t).unwrap();
+            }
+            p.run().unwrap();
+            let read: Vec<Tensor> = g
+                .outputs
+                .iter()
+                .chain(&keep)
+                .map(|&t| p.read(t).unwrap())
+                .collect();
+            let st = p.gpu_program().map(|p| p.stats.clone());
+            (read, st)
+        };
+        let (want, _) = run(&Backend::Cpu, false);
+        let (copied, st0) = run(&gpu, false);
+        let (placed, st1) = run(&gpu, true);
+        let (st0, st1) = (st0.unwrap(), st1.unwrap());
+        for (k, w) in want.iter().enumerate() {
+            assert_eq!(copied[k].data, w.data, "copied, value {k}");
+            assert_eq!(placed[k].data, w.data, "in place, value {k}");
+        }
+        assert_eq!(st0.in_place_values, 0);
+        assert!(st1.in_place_values >= 1, "{st1:?}");
+        // Each input placed is one copy fewer.
+        assert_eq!(st0.dispatches - st1.dispatches, st1.in_place_values);
+        assert!(st1.traffic_bytes < st0.traffic_bytes);
+        assert!(
+            st1.activation_bytes <= st0.activation_bytes,
+            "{st1:?} {st0:?}"
+        );
+    }
+
+    #[test]
+    fn concat_inputs_in_place_follow_the_rules() {
+        let (g, t) = concat_graph();
+        let id = |n: &str| t.iter().find(|e| e.0 == n).unwrap().1.idx();
+        let out = |n: &str| g.find(n).unwrap().idx();
+        let p = concat_parents(&g, 32);
+        assert_eq!(p[id("a")], None, "b's producer reads a");
+        assert_eq!(p[id("b")], Some((out("ab"), 3 * 128)));
+        assert_eq!(p[id("ab")], Some((out("abc"), 0)));
+        assert_eq!(p[id("c")], Some((out("abc"), 6 * 128)));
+        assert_eq!(p[id("u1")], Some((out("uu"), 0)));
+        assert_eq!(p[id("u2")], None, "byte 140 is not 32-aligned");
+        assert_eq!(p[id("w1")], None, "a batch of 2 interleaves the inputs");
+        assert_eq!(p[id("x")], None, "a graph input");
+        // With an alignment of 4 bytes u2 fits.
+        assert_eq!(concat_parents(&g, 4)[id("u2")], Some((out("uu"), 140)));
+        // Every value inside another lies within it, and the root lives over its lifetime.
+        let lt = lifetimes_in_place(&g, &[], u64::MAX, Some(32), &mut |_| Ok(0)).unwrap();
+        let mut inside = 0;
+        for (v, w) in lt.within.iter().enumerate() {
+            let Some((r, off)) = *w else { continue };
+            inside += 1;
+            let (c, root) = (lt.intervals[v], lt.intervals[r]);
+            assert!(lt.within[r].is_none());
+            assert!(off + c.bytes <= root.bytes);
+            assert!(root.first <= c.first && c.last <= root.last);
+        }
+        assert_eq!(inside, 4, "b (in abc through ab), ab, c, u1");
+        let (_, rb) = lt.within[lt
+            .owner
+            .iter()
+            .position(|o| *o == Owner::Tensor(id("b")))
+            .unwrap()]
+        .unwrap();
+        assert_eq!(rb, 3 * 128, "b at 384 B of ab, ab at 0 of abc");
+        // A cost that any in place raises keeps every value on its own.
+        let none = lifetimes_in_place(&g, &[], u64::MAX, Some(32), &mut |lt| {
+            Ok(lt.in_place_count() as u64)
+        })
+        .unwrap();
+        assert_eq!(none.in_place_count(), 0);
+    }
 
     fn lim(align: u64) -> PlanLimits {
         PlanLimits {

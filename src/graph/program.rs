@@ -42,6 +42,11 @@ pub struct CompileOptions {
     /// redoes the transforms in each run (what compiling took, ~0.2-0.5 s, once per
     /// forward). Results are bit-identical either way.
     pub cpu_prepare_per_run: bool,
+    /// GPU only, with `reuse`: producers write the inputs of a concatenation in place, inside
+    /// its output, where the memory plan allows it ([`super::plan::lifetimes_in_place`]), so
+    /// the concatenation copies only the rest; false: every input is copied (before/after
+    /// measurements and tests). Results are bit-identical either way.
+    pub concat_in_place: bool,
 }
 
 impl Default for CompileOptions {
@@ -55,6 +60,7 @@ impl Default for CompileOptions {
             tuning: None,
             cpu_prepare: true,
             cpu_prepare_per_run: true,
+            concat_in_place: true,
         }
     }
 }
@@ -79,6 +85,11 @@ pub struct ProgramStats {
     /// CPU: the most bytes the executor's buffer pool held during the last run.
     pub pool_peak_bytes: u64,
     pub dispatches: usize,
+    /// GPU: bytes of activations the nodes read and write per run (see
+    /// [`super::plan::PlanReport::traffic_bytes`]); 0 on the CPU.
+    pub traffic_bytes: u64,
+    /// GPU: concatenation inputs their producers write in place; 0 on the CPU.
+    pub in_place_values: usize,
     pub pipelines: usize,
     /// GPU: distinct convolution shapes, and how many a tuning cache's entry served.
     pub conv_shapes: usize,
@@ -377,6 +388,8 @@ impl Program {
                 },
                 pool_peak_bytes: *pool_peak,
                 dispatches: self.graph.nodes.len(),
+                traffic_bytes: 0,
+                in_place_values: 0,
                 pipelines: 0,
                 conv_shapes: 0,
                 conv_shapes_tuned: 0,
@@ -389,6 +402,8 @@ impl Program {
                 prepared_raw_bytes: 0,
                 pool_peak_bytes: 0,
                 dispatches: p.stats.dispatches,
+                traffic_bytes: p.stats.traffic_bytes,
+                in_place_values: p.stats.in_place_values,
                 pipelines: p.stats.pipelines,
                 conv_shapes: p.stats.conv_shapes,
                 conv_shapes_tuned: p.stats.conv_shapes_tuned,

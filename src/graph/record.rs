@@ -4,7 +4,7 @@
 //! record into bind groups; the plan report records without creating pipelines.
 
 use super::gpu::memory_plan;
-use super::plan::{self, lifetimes, owner_name, Lifetimes, Owner, PlanReport};
+use super::plan::{self, owner_name, Lifetimes, Owner, PlanReport};
 use super::{BufRef, CompileOptions, GpuIo, GpuTensor, Graph, TensorKind};
 use crate::error::Result;
 use crate::gpu::{fmt_bytes, Gpu, Kernel, Kernels};
@@ -151,6 +151,10 @@ pub(super) struct Recorded {
     pub(super) tensor_buf: Vec<Option<BufRef>>,
     /// Every convolution dispatched: its shape key and whether a tuned configuration served it.
     pub(super) convs: Vec<(String, bool)>,
+    /// Activation traffic: bytes of values the nodes with dispatches read and write, each
+    /// distinct value input counted once per node and each output once (a model of the
+    /// memory traffic fusion saves, not a measurement of the caches).
+    pub(super) traffic: u64,
 }
 
 /// Record every node's dispatches. With `build`, constants are uploaded and pipelines created;
@@ -228,6 +232,7 @@ pub(super) fn record(
     }
     let dummy = BufRef(nv + n_constants);
     let mut pending: Vec<PendingStep> = Vec::new();
+    let mut traffic = 0u64;
     let mut convs = Vec::new();
     for (ni, n) in g.nodes.iter().enumerate() {
         let outputs = n
@@ -257,6 +262,14 @@ pub(super) fn record(
                 .collect(),
             outputs,
             scratch: lt.scratch_of[ni].iter().map(|&k| BufRef(k)).collect(),
+            in_place: n
+                .inputs
+                .iter()
+                .map(|&i| {
+                    lt.parent[i.idx()]
+                        .is_some_and(|(p, _)| Some(p) == n.outputs.first().map(|o| o.idx()))
+                })
+                .collect(),
         };
         // Inputs that are not also outputs or scratch (an op may alias neither).
         let read_only: Vec<BufRef> = io
@@ -265,6 +278,7 @@ pub(super) fn record(
             .map(|t| t.buf)
             .filter(|b| !io.outputs.iter().any(|o| o.buf == *b) && !io.scratch.contains(b))
             .collect();
+        let before = pending.len();
         let mut enc = Encoder {
             read_only,
             gpu,
@@ -285,6 +299,9 @@ pub(super) fn record(
                 e.context(format!("node '{}' ({})", n.name, n.op.kind()))
             }
         })?;
+        if pending.len() > before {
+            traffic += node_traffic(g, n, &io.in_place);
+        }
     }
     Ok(Recorded {
         pending,
@@ -292,7 +309,34 @@ pub(super) fn record(
         constant_bytes,
         tensor_buf,
         convs,
+        traffic,
     })
+}
+
+/// Bytes of activations node `n` moves (see [`Recorded::traffic`]): each distinct value input
+/// read once and each output written once; a concatenation moves only the inputs it copies
+/// (read and written), not those placed in place (`in_place`).
+fn node_traffic(g: &Graph, n: &super::Node, in_place: &[bool]) -> u64 {
+    let bytes = |t: &super::TensorId| g.tensors[t.idx()].bytes();
+    let value = |t: &&super::TensorId| !matches!(g.tensors[t.idx()].kind, TensorKind::Constant(_));
+    if n.op.gpu_concat_axis().is_some() {
+        return n
+            .inputs
+            .iter()
+            .zip(in_place)
+            .filter(|(_, &p)| !p)
+            .map(|(t, _)| 2 * bytes(t))
+            .sum();
+    }
+    let mut seen: Vec<super::TensorId> = Vec::new();
+    let mut sum = 0;
+    for t in n.inputs.iter().filter(value) {
+        if !seen.contains(t) {
+            seen.push(*t);
+            sum += bytes(t);
+        }
+    }
+    sum + n.outputs.iter().map(bytes).sum::<u64>()
 }
 
 /// The distinct convolution shapes of `g` (keys of [`crate::ops::conv::ConvShape`]) as a
@@ -305,9 +349,38 @@ pub fn conv_shapes(
 ) -> Result<Vec<(String, bool)>> {
     let lowered = lowered(gpu, g, opts)?;
     let g = lowered.as_ref().unwrap_or(g);
-    let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
+    let lt = lifetimes_for(gpu, g, opts)?;
     let rec = record(gpu, g, &lt, opts, false)?;
     Ok(distinct_convs(&rec.convs))
+}
+
+/// The values of `g` and their lifetimes as a program compiled with `opts` on `gpu` plans them:
+/// concatenation inputs in place where that does not make the memory plan larger
+/// ([`plan::lifetimes_in_place`]). The cost of a choice is the plan of its values under the
+/// read-only/read-write pairs of a recording without any in place (what a choice changes is
+/// which values share memory, and it removes the copies of the inputs it places, whose pairs
+/// become a value with itself).
+pub(super) fn lifetimes_for(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<Lifetimes> {
+    let max_bind = gpu.limits.max_storage_buffer_binding_size;
+    let Some(align) = super::gpu::in_place_align(&gpu.limits, opts) else {
+        return plan::lifetimes(g, &opts.keep, max_bind);
+    };
+    let base = plan::lifetimes(g, &opts.keep, max_bind)?;
+    let rec = record(gpu, g, &base, opts, false)?;
+    let pairs = conflicts(g, &base, &rec.pending)?;
+    plan::lifetimes_in_place(g, &opts.keep, max_bind, Some(align), &mut |lt| {
+        let mut mapped: Vec<(usize, usize)> = pairs
+            .iter()
+            .map(|&(a, b)| (lt.root(a).0, lt.root(b).0))
+            .filter(|(a, b)| a != b)
+            .map(|(a, b)| (a.min(b), a.max(b)))
+            .collect();
+        mapped.sort_unstable();
+        mapped.dedup();
+        Ok(memory_plan(&gpu.limits, g, lt, &mapped, opts)?
+            .0
+            .total_bytes())
+    })
 }
 
 /// The f16 lowering of `g` when `opts` asks for f16 on `gpu` (as [`super::Program`]
@@ -344,12 +417,14 @@ pub(super) fn conflicts(
             if b.0 >= nv {
                 continue; // a constant or the dummy: a buffer of its own
             }
+            // A value inside another shares its root's memory (and arena).
+            let v = lt.root(b.0).0;
             let binding = i as u32 + 1;
             if let Ok(j) = p.access.storage.binary_search_by_key(&binding, |&(b, _)| b) {
                 if p.access.storage[j].1 {
-                    ro.push(b.0);
+                    ro.push(v);
                 } else {
-                    rw.push(b.0);
+                    rw.push(v);
                 }
             }
         }
@@ -376,7 +451,7 @@ pub(super) fn conflicts(
 pub fn plan_report(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<PlanReport> {
     let lowered = lowered(gpu, g, opts)?;
     let g = lowered.as_ref().unwrap_or(g);
-    let lt = lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
+    let lt = lifetimes_for(gpu, g, opts)?;
     let rec = record(gpu, g, &lt, opts, false)?;
     let conflicts = conflicts(g, &lt, &rec.pending)?;
     let (mp, limits) = memory_plan(&gpu.limits, g, &lt, &conflicts, opts)?;
@@ -385,13 +460,15 @@ pub fn plan_report(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) -> Result<P
         values: lt
             .owner
             .iter()
-            .zip(&lt.intervals)
-            .map(|(o, v)| (owner_name(g, *o), *v))
+            .zip(lt.planned_intervals())
+            .map(|(o, v)| (owner_name(g, *o), v))
             .collect(),
         dispatches: rec.pending.len(),
+        traffic_bytes: rec.traffic,
+        in_place_values: lt.in_place_count(),
         constant_bytes: rec.constant_bytes,
         plan_bytes: mp.total_bytes(),
-        live_peak_bytes: plan::live_peak(&lt.intervals),
+        live_peak_bytes: plan::live_peak(&lt.planned_intervals()),
         arenas: mp.arena_bytes.clone(),
         limits,
         conflicts: conflicts.len(),

@@ -139,14 +139,21 @@ impl Op for Concat {
         crate::graph::follow_f16(have, n_out)
     }
 
+    fn gpu_concat_axis(&self) -> Option<usize> {
+        Some(self.axis)
+    }
+
+    /// One row copy per input, except the inputs their producers already wrote in place.
     fn gpu(&self, enc: &mut Encoder<'_>, io: &GpuIo) -> Result<()> {
         let y = &io.outputs[0];
         let (outer, inner) = outer_inner(&y.shape, self.axis);
         let dst_row = y.shape[self.axis] * inner;
         let mut off = 0;
-        for x in &io.inputs {
+        for (k, x) in io.inputs.iter().enumerate() {
             let row = x.shape[self.axis] * inner;
-            copy_rows(enc, x, y, outer, row, row, 0, dst_row, off)?;
+            if !io.in_place.get(k).copied().unwrap_or(false) {
+                copy_rows(enc, x, y, outer, row, row, 0, dst_row, off)?;
+            }
             off += row;
         }
         Ok(())

@@ -34,6 +34,20 @@ fn plan_only_report_matches_the_compiled_program() {
     let step = live.iter().position(|&b| b == r.live_peak_bytes).unwrap();
     let sum: u64 = r.live_at(step).iter().map(|&(_, b)| b).sum();
     assert_eq!(sum, r.live_peak_bytes);
+    // Concatenation inputs written in place by their producers: each is one copy dispatch
+    // fewer, and the plan is chosen so as to be no larger than with every input copied.
+    let copied = CompileOptions {
+        concat_in_place: false,
+        ..Default::default()
+    };
+    let c = plan_report(gpu, &m.graph, &copied).unwrap();
+    assert_eq!(c.in_place_values, 0);
+    assert!(r.in_place_values >= 100, "{}", r.in_place_values);
+    assert_eq!(c.dispatches - r.dispatches, r.in_place_values);
+    assert!(r.traffic_bytes < c.traffic_bytes);
+    assert!(r.plan_bytes <= c.plan_bytes);
+    assert_eq!(st.in_place_values, r.in_place_values);
+    assert_eq!(st.traffic_bytes, r.traffic_bytes);
 }
 
 #[test]
