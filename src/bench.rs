@@ -543,6 +543,16 @@ pub fn plan_model(
                 fmt_bytes(r.plan_without_conflicts_bytes),
                 fmt_bytes(copied.plan_without_conflicts_bytes)
             );
+            let (xd, xb) = g.unfused_passes();
+            println!(
+                "  fusion: {} dispatches, activation traffic {} per forward pass; without the concatenations in place {}, {}; and without the fused epilogues, norm activations and GRU gate arithmetic too (each elementwise step its own pass, as the official code runs them) {}, {}",
+                r.dispatches,
+                fmt_bytes(r.traffic_bytes),
+                copied.dispatches,
+                fmt_bytes(copied.traffic_bytes),
+                copied.dispatches + xd,
+                fmt_bytes(copied.traffic_bytes + xb)
+            );
             // The largest values live at the peak of each block of the network.
             let live = r.live_by_step();
             let mut blocks: Vec<(&str, usize)> = Vec::new(); // (block, step of its peak)

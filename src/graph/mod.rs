@@ -253,6 +253,14 @@ pub trait Op: Send + Sync + std::fmt::Debug {
     fn gpu_dtypes(&self, _have: &[DType], _n_outputs: usize) -> Option<(Vec<DType>, Vec<DType>)> {
         None
     }
+    /// Fusion accounting (`bench model --plan-only`): how many dispatches and f32 bytes of
+    /// activations more than this op's own pass (its node traffic, each input and output
+    /// once) the work it fuses would take as the official code runs it, each elementwise
+    /// operation a pass of its own (an activation after a convolution or a norm, a residual
+    /// add, the GRU's gate arithmetic). Default `(0, 0)`: nothing fused.
+    fn unfused_passes(&self, _inputs: &[&[usize]], _outputs: &[&[usize]]) -> (usize, u64) {
+        (0, 0)
+    }
     /// Multiply-accumulate count (for benchmarks and the cost report).
     fn macs(&self, _inputs: &[&[usize]], _outputs: &[&[usize]]) -> u64 {
         0
@@ -474,6 +482,23 @@ impl Graph {
         let ins: Vec<&[usize]> = n.inputs.iter().map(|&i| self.shape(i)).collect();
         let outs: Vec<&[usize]> = n.outputs.iter().map(|&i| self.shape(i)).collect();
         n.op.macs(&ins, &outs)
+    }
+
+    /// Fusion accounting: the dispatches and activation bytes the nodes' fused work would add
+    /// as passes of its own ([`Op::unfused_passes`], summed; bytes in each node's output
+    /// dtype).
+    pub fn unfused_passes(&self) -> (usize, u64) {
+        self.nodes.iter().fold((0, 0), |(d, b), n| {
+            let ins: Vec<&[usize]> = n.inputs.iter().map(|&i| self.shape(i)).collect();
+            let outs: Vec<&[usize]> = n.outputs.iter().map(|&i| self.shape(i)).collect();
+            let (nd, nb) = n.op.unfused_passes(&ins, &outs);
+            // Counted in f32; an f16 lowering's values are half the bytes.
+            let size = n
+                .outputs
+                .first()
+                .map_or(4, |&o| self.tensors[o.idx()].dtype.size());
+            (d + nd, b + nb * size / 4)
+        })
     }
 
     /// Bytes of all constants.

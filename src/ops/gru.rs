@@ -98,6 +98,17 @@ impl Op for GruRh {
         "gru_rh"
     }
 
+    /// Unfused: `r·h` (reads 2 Ch, writes Ch) and `cat[r·h, x]` (reads and writes Ch + Cx),
+    /// 5 Ch + 2 Cx values in 2 passes, against this op's zr, hx and output: 4 Ch + 2 Cx
+    /// (per pixel; as two inputs or hx, the same).
+    fn unfused_passes(&self, inputs: &[&[usize]], _outputs: &[&[usize]]) -> (usize, u64) {
+        let Some(zr) = inputs.first() else {
+            return (0, 0);
+        };
+        let ch_px = zr.iter().product::<usize>() / 2;
+        (1, ch_px as u64 * 4)
+    }
+
     fn infer(&self, inputs: &[&[usize]]) -> std::result::Result<Vec<Vec<usize>>, String> {
         if inputs.len() != 2 && inputs.len() != 3 {
             return Err(format!(
@@ -216,6 +227,26 @@ impl Op for GruUpdate {
         "gru_update"
     }
 
+    /// Unfused: `1 − z` (2 Ch), `(1 − z)·h`, `z·q`, their sum (3 Ch each): 11 Ch values in 4
+    /// passes, and with `carry_x` the next pass's `cat[h', x]` (2 Chx, Chx = hx's channels);
+    /// this op moves zr (2 Ch), hx (Chx), q (Ch) and its output (Ch, or Chx with `carry_x`).
+    /// Per pixel: 3 passes and 7 Ch − Chx values more, or 4 passes and 8 Ch more.
+    fn unfused_passes(&self, inputs: &[&[usize]], _outputs: &[&[usize]]) -> (usize, u64) {
+        let (Some(zr), Some(hx)) = (inputs.first(), inputs.get(1)) else {
+            return (0, 0);
+        };
+        let (Some(&c2), Some(&chx)) = (zr.get(1), hx.get(1)) else {
+            return (0, 0);
+        };
+        let ch = (c2 / 2) as u64;
+        let px = (zr.iter().product::<usize>() / c2.max(1)) as u64;
+        if self.carry_x {
+            (4, 8 * ch * px * 4)
+        } else {
+            (3, (7 * ch).saturating_sub(chx as u64) * px * 4)
+        }
+    }
+
     fn infer(&self, inputs: &[&[usize]]) -> std::result::Result<Vec<Vec<usize>>, String> {
         if inputs.len() != 3 {
             return Err(format!(
@@ -315,6 +346,40 @@ mod tests {
     use super::*;
     use crate::ops::harness::{check_op, Case};
     use crate::ops::Rng;
+
+    /// The fusion accounting against the passes counted by hand: Ch = 2, Cx = 3, 4x5 pixels.
+    #[test]
+    fn unfused_accounting_counts_the_official_passes() {
+        use crate::ops::norm::InstanceNorm;
+        use crate::ops::Act;
+        let (zr, hx, q) = ([1usize, 4, 4, 5], [1usize, 5, 4, 5], [1usize, 2, 4, 5]);
+        let px = 20u64;
+        // Official: r·h (3 Ch) and cat (2 Chx); fused: zr, hx, output.
+        let (unf, fused) = ((3 * 2 + 2 * 5) * px, (4 + 5 + 5) * px);
+        assert_eq!(
+            GruRh.unfused_passes(&[&zr, &hx], &[&hx]),
+            (1, (unf - fused) * 4)
+        );
+        // Official: 1 − z, two products, a sum (11 Ch), then cat[h', x] (2 Chx); fused: zr,
+        // hx, q and the output (Chx with carry_x, Ch without).
+        let (unf, fused) = ((11 * 2 + 2 * 5) * px, (4 + 5 + 2 + 5) * px);
+        assert_eq!(
+            GruUpdate::carry_x().unfused_passes(&[&zr, &hx, &q], &[&hx]),
+            (4, (unf - fused) * 4)
+        );
+        let (unf, fused) = (11 * 2 * px, (4 + 5 + 2 + 2) * px);
+        assert_eq!(
+            GruUpdate::new().unfused_passes(&[&zr, &hx, &q], &[&q]),
+            (3, (unf - fused) * 4)
+        );
+        // A norm with a residual and an activation: the add reads 2 and writes 1 where the
+        // fused op reads the residual (2 more), the activation reads and writes (2 more).
+        let x = [1usize, 3, 4, 5];
+        let n = InstanceNorm::new(Act::Relu).with_residual();
+        assert_eq!(n.unfused_passes(&[&x, &x], &[&x]), (2, 4 * 60 * 4));
+        let n = InstanceNorm::new(Act::None);
+        assert_eq!(n.unfused_passes(&[&x], &[&x]), (0, 0));
+    }
 
     fn sigmoid_input(r: &mut Rng) -> f32 {
         r.uniform()

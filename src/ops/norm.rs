@@ -53,6 +53,11 @@ impl Op for InstanceNorm {
         "instance_norm"
     }
 
+    fn unfused_passes(&self, _inputs: &[&[usize]], outputs: &[&[usize]]) -> (usize, u64) {
+        let out = outputs.first().map_or(0, |o| o.iter().product());
+        super::conv::unfused_epilogue(self.residual, self.act, out)
+    }
+
     fn infer(&self, inputs: &[&[usize]]) -> std::result::Result<Vec<Vec<usize>>, String> {
         let want = 1 + self.residual as usize;
         if inputs.len() != want {
@@ -294,6 +299,11 @@ pub struct BatchNorm {
 }
 
 impl Op for BatchNorm {
+    fn unfused_passes(&self, _inputs: &[&[usize]], outputs: &[&[usize]]) -> (usize, u64) {
+        let out = outputs.first().map_or(0, |o| o.iter().product());
+        super::conv::unfused_epilogue(false, self.act, out)
+    }
+
     fn kind(&self) -> &'static str {
         "batch_norm"
     }

@@ -133,6 +133,15 @@ impl Epilogue {
     }
 }
 
+/// What a residual add and an activation over `out` f32 values would add as passes of their
+/// own (fusion accounting): each one dispatch and `2 * out` values more than the fused op
+/// moves (the add reads the output and the residual and writes, where the fused op reads the
+/// residual; the activation reads and writes the output).
+pub(crate) fn unfused_epilogue(residual: bool, act: Act, out: usize) -> (usize, u64) {
+    let passes = residual as usize + (act != Act::None) as usize;
+    (passes, passes as u64 * 2 * out as u64 * 4)
+}
+
 /// `y = act(y + bias[c] + res)` over `[N, c, plane]` (the CPU epilogue of the family, and of
 /// the attention's projection).
 pub(crate) fn epilogue(
@@ -216,6 +225,12 @@ impl<T: ConvOp> Op for T {
         out.extend_from_slice(&g.o[5 - T::RANK..]);
         epi.check_bias_res(inputs, g.cout, &out)?;
         Ok(vec![out])
+    }
+
+    fn unfused_passes(&self, _inputs: &[&[usize]], outputs: &[&[usize]]) -> (usize, u64) {
+        let out = outputs.first().map_or(0, |o| o.iter().product());
+        let e = self.epi();
+        unfused_epilogue(e.residual, e.act, out)
     }
 
     /// Counted like PyTorch's hooks (spec §6): every output (a transposed convolution: every
