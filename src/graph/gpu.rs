@@ -10,7 +10,9 @@
 //! binding starting at 0 (sizes come from their parameters, never from `arrayLength`). Inputs
 //! and outputs live in the arenas like every other value: `set_input`, `set_input_buffer` and
 //! `read` use their offsets. An input's range is reused once its last reader has run, so inputs
-//! must be set before every run. Constants keep one buffer each. With `reuse == false` (the op
+//! must be set before every run. A concatenation input may lie inside the concatenation's
+//! output (its producer writes it in place, [`plan::lifetimes_in_place`]): its view is a range
+//! of the output's. Constants keep one buffer each. With `reuse == false` (the op
 //! tests) every value gets its own buffer, followed by guard words when `guard` is set.
 
 use super::debug::guard_bytes;

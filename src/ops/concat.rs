@@ -5,7 +5,9 @@
 //! (`outer` = product of the dims before `axis`, `inner` = product of those after it): every
 //! input of a concat (and the output of a slice) is then a block of whole rows. The GPU path
 //! issues one strided row copy per input (`shaders/concat.wgsl`), each reading and writing
-//! every value once.
+//! every value once, except for the inputs the memory plan placed inside the output (a
+//! concatenation along an axis with only 1s before it, [`crate::graph::plan::lifetimes_in_place`]):
+//! their producers wrote them in place ([`crate::graph::GpuIo::in_place`]).
 
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
