@@ -497,7 +497,8 @@ fn concat_parents(g: &Graph, align: u64) -> Vec<Option<(usize, u64)>> {
 /// offset that is a multiple of `in_place_align` (the adapter's storage offset alignment), is
 /// a range of the output's memory: its producer writes it there, the concatenation copies
 /// only the other inputs. Not where the node writing a range would read another range of the
-/// same memory (then that input is copied). Nested concatenations nest.
+/// same memory (then that input is copied). Nested concatenations nest. Each candidate is kept
+/// only if `cost` of the values with it is no more than without (`u64::MAX` refuses it).
 pub fn lifetimes_in_place(
     g: &Graph,
     keep: &[TensorId],

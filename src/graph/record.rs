@@ -367,19 +367,31 @@ pub(super) fn lifetimes_for(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) ->
     };
     let base = plan::lifetimes(g, &opts.keep, max_bind)?;
     let rec = record(gpu, g, &base, opts, false)?;
-    let pairs = conflicts(g, &base, &rec.pending)?;
+    let pairs = access_pairs(&base, &rec.pending);
     plan::lifetimes_in_place(g, &opts.keep, max_bind, Some(align), &mut |lt| {
-        let mut mapped: Vec<(usize, usize)> = pairs
-            .iter()
-            .map(|&(a, b)| (lt.root(a).0, lt.root(b).0))
-            .filter(|(a, b)| a != b)
-            .map(|(a, b)| (a.min(b), a.max(b)))
-            .collect();
+        let mut mapped: Vec<(usize, usize)> = Vec::with_capacity(pairs.len());
+        for &(node, a, b) in &pairs {
+            let (ra, rb) = (lt.root(a).0, lt.root(b).0);
+            if ra != rb {
+                mapped.push((ra.min(rb), ra.max(rb)));
+                continue;
+            }
+            // The same memory read-only and read-write: only a concatenation's copy of an
+            // input now in place, a dispatch that no longer exists. Anything else refuses
+            // the choice (the compile would fail on it).
+            let out = g.nodes[node].outputs.first().map(|o| o.idx());
+            let placed_by_node = [a, b].iter().any(|&v| match lt.owner[v] {
+                Owner::Tensor(t) => lt.parent[t].is_some_and(|(p, _)| Some(p) == out),
+                Owner::Scratch { .. } => false,
+            });
+            if !(placed_by_node && g.nodes[node].op.gpu_concat_axis().is_some()) {
+                return Ok(u64::MAX);
+            }
+        }
         mapped.sort_unstable();
         mapped.dedup();
-        Ok(memory_plan(&gpu.limits, g, lt, &mapped, opts)?
-            .0
-            .total_bytes())
+        // A plan that fails refuses the choice too (the compile reports the plan without it).
+        Ok(memory_plan(&gpu.limits, g, lt, &mapped, opts).map_or(u64::MAX, |p| p.0.total_bytes()))
     })
 }
 
@@ -400,13 +412,9 @@ pub(super) fn distinct_convs(convs: &[(String, bool)]) -> Vec<(String, bool)> {
     out
 }
 
-/// Pairs of values that one dispatch binds with different access (one read-only, one
-/// read-write): WebGPU forbids that for one buffer, so they must be in different arenas.
-pub(super) fn conflicts(
-    g: &Graph,
-    lt: &Lifetimes,
-    pending: &[PendingStep],
-) -> Result<Vec<(usize, usize)>> {
+/// Every (node, read-only value, read-write value) that one of `pending`'s dispatches binds
+/// (values as recorded, not mapped to their roots), without repeats.
+fn access_pairs(lt: &Lifetimes, pending: &[PendingStep]) -> Vec<(usize, usize, usize)> {
     let nv = lt.intervals.len();
     let mut out = Vec::new();
     let (mut ro, mut rw) = (Vec::new(), Vec::new());
@@ -417,30 +425,45 @@ pub(super) fn conflicts(
             if b.0 >= nv {
                 continue; // a constant or the dummy: a buffer of its own
             }
-            // A value inside another shares its root's memory (and arena).
-            let v = lt.root(b.0).0;
             let binding = i as u32 + 1;
             if let Ok(j) = p.access.storage.binary_search_by_key(&binding, |&(b, _)| b) {
                 if p.access.storage[j].1 {
-                    ro.push(v);
+                    ro.push(b.0);
                 } else {
-                    rw.push(v);
+                    rw.push(b.0);
                 }
             }
         }
         for &r in &ro {
             for &w in &rw {
-                if r == w {
-                    bail!(
-                        "node '{}': kernel {} binds {} both read-only and read-write",
-                        g.nodes[p.node].name,
-                        p.label,
-                        owner_name(g, lt.owner[r])
-                    );
-                }
-                out.push((r.min(w), r.max(w)));
+                out.push((p.node, r, w));
             }
         }
+    }
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// Pairs of values that one dispatch binds with different access (one read-only, one
+/// read-write): WebGPU forbids that for one buffer, so they must be in different arenas. A
+/// value inside another counts as its root (it shares the root's memory and arena).
+pub(super) fn conflicts(
+    g: &Graph,
+    lt: &Lifetimes,
+    pending: &[PendingStep],
+) -> Result<Vec<(usize, usize)>> {
+    let mut out = Vec::new();
+    for (node, r, w) in access_pairs(lt, pending) {
+        let (r, w) = (lt.root(r).0, lt.root(w).0);
+        if r == w {
+            bail!(
+                "node '{}': a kernel binds {} both read-only and read-write",
+                g.nodes[node].name,
+                owner_name(g, lt.owner[r])
+            );
+        }
+        out.push((r.min(w), r.max(w)));
     }
     out.sort_unstable();
     out.dedup();
