@@ -146,6 +146,10 @@ pub struct ModelBench {
     pub constant_bytes: u64,
     pub gmac: f64,
     pub dispatches: usize,
+    /// GPU: node activation traffic per forward pass and the concatenation inputs written in
+    /// place (0 on the CPU).
+    pub traffic_bytes: u64,
+    pub in_place_values: usize,
     /// GPU: distinct convolution shapes, and how many a tuning cache's entry served.
     pub conv_shapes: (usize, usize),
     pub memory: MemoryReport,
@@ -311,6 +315,8 @@ pub fn run_model(
         constant_bytes: st.constant_bytes,
         gmac,
         dispatches: st.dispatches,
+        traffic_bytes: st.traffic_bytes,
+        in_place_values: st.in_place_values,
         conv_shapes: (st.conv_shapes, st.conv_shapes_tuned),
         memory: MemoryReport {
             weights_bytes: weights.numel() as u64 * 4,
@@ -352,6 +358,8 @@ impl ModelBench {
             "live_peak_bytes": self.live_peak_bytes,
             "constant_bytes": self.constant_bytes,
             "dispatches": self.dispatches,
+            "traffic_bytes": self.traffic_bytes,
+            "concat_inputs_in_place": self.in_place_values,
             "conv_shapes": self.conv_shapes.0,
             "conv_shapes_tuned": self.conv_shapes.1,
             "gmac": self.gmac,
@@ -408,6 +416,13 @@ impl ModelBench {
             fmt_bytes(self.constant_bytes),
             self.dispatches
         );
+        if self.traffic_bytes > 0 {
+            println!(
+                "  activation traffic {} per forward pass (each node's inputs and outputs once); {} concatenation inputs written in place by their producers",
+                fmt_bytes(self.traffic_bytes),
+                self.in_place_values
+            );
+        }
         let m = &self.memory;
         if self.backend.starts_with("cpu") {
             println!(
