@@ -603,7 +603,7 @@ pub fn lifetimes_in_place(
                 trial.parent[t] = candidates[t];
                 (trial.within, trial.intervals) = nest(g, &trial.parent, &value_of, &iv)?;
                 let c = cost(&trial)?;
-                if c <= best {
+                if c != u64::MAX && c <= best {
                     (lt, best) = (trial, c);
                 }
             }
