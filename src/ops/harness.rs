@@ -44,8 +44,13 @@ pub struct Case {
     pub name: String,
     /// The benchmark group (`bicmp bench <group>`); empty for test-only cases.
     pub group: &'static str,
-    /// Check-mode bound on max|GPU - CPU|, relative to max|CPU|.
+    /// Check-mode bound on max|GPU - CPU|, relative to max|CPU| (or to [`Case::scale`]
+    /// where that is larger).
     pub tol: f64,
+    /// The magnitude the errors scale with where the output can be far smaller than the
+    /// values it was computed from (a sum that cancels): the bound is `tol` times
+    /// max(max|CPU|, scale). Default 0 (max|CPU| alone).
+    pub scale: f64,
     op: Box<dyn Op>,
     inputs: Vec<Input>,
 }
@@ -67,6 +72,7 @@ impl Case {
             name: String::new(),
             group: "",
             tol: DEFAULT_TOL,
+            scale: 0.0,
             op: Box::new(op),
             inputs: Vec::new(),
         }
@@ -81,6 +87,11 @@ impl Case {
     }
     pub fn tol(mut self, tol: f64) -> Case {
         self.tol = tol;
+        self
+    }
+    /// See [`Case::scale`].
+    pub fn scale(mut self, scale: f64) -> Case {
+        self.scale = scale;
         self
     }
     fn push(mut self, shape: &[usize], gen: Gen, constant: bool) -> Case {
@@ -346,7 +357,7 @@ pub fn check_case_opts(
     seed: u64,
     opts: CompileOptions,
 ) -> Result<CheckReport> {
-    let (name, tol) = (case.label(), case.tol);
+    let (name, tol, scale) = (case.label(), case.tol, case.scale);
     let kind = format!(
         "{name} ({}, kernels {})",
         case.op.kind(),
@@ -387,7 +398,7 @@ pub fn check_case_opts(
             bail!("{kind}: output shapes differ");
         }
         let d = diff(&got.data, &want.data);
-        let bound = tol * d.max_abs_ref.max(1e-30);
+        let bound = tol * d.max_abs_ref.max(scale).max(1e-30);
         diffs.push((d, bound));
         outputs.push(got);
     }
@@ -454,7 +465,7 @@ pub fn check_op_seeded(case: Case, tol: f64, seed: u64, policy: KernelPolicy) ->
     for (d, bound) in &r.diffs {
         assert!(
             d.non_finite == 0 && d.max_abs <= *bound,
-            "{} {op}: GPU vs CPU {d} exceeds bound {bound:.3e} (tol {tol:e} x max|ref|)",
+            "{} {op}: GPU vs CPU {d} exceeds bound {bound:.3e} (tol {tol:e} x max(max|ref|, scale))",
             r.name
         );
     }

@@ -643,7 +643,12 @@ mod tests {
                     let op = InstanceNorm { act, residual: res };
                     let mut case = Case::new(op).input(&[n, c, h, w], 2.0);
                     if res {
-                        case = case.input(&[n, c, h, w], 1.0);
+                        // IN(x) + residual can cancel (a 2-value plane normalises to +-1, a
+                        // residual near -1 leaves ~1e-3): the error is that of the addends,
+                        // |IN(x)| >= 1 somewhere in every plane, so the bound scales with 1
+                        // at least (a seed gave 6e-8 = half an ulp of 1 against max|ref|
+                        // 2.5e-3).
+                        case = case.input(&[n, c, h, w], 1.0).scale(1.0);
                     }
                     check_op(case, 2e-6);
                 }
