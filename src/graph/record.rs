@@ -349,7 +349,8 @@ pub fn conv_shapes(
 ) -> Result<Vec<(String, bool)>> {
     let lowered = lowered(gpu, g, opts)?;
     let g = lowered.as_ref().unwrap_or(g);
-    let lt = lifetimes_for(gpu, g, opts)?;
+    // Where values live does not change a convolution's shape: no in-place choice needed.
+    let lt = plan::lifetimes(g, &opts.keep, gpu.limits.max_storage_buffer_binding_size)?;
     let rec = record(gpu, g, &lt, opts, false)?;
     Ok(distinct_convs(&rec.convs))
 }
@@ -370,7 +371,7 @@ pub(super) fn lifetimes_for(gpu: &Arc<Gpu>, g: &Graph, opts: &CompileOptions) ->
     let pairs = access_pairs(&base, &rec.pending);
     plan::lifetimes_in_place(g, &opts.keep, max_bind, Some(align), &mut |lt| {
         let mut mapped: Vec<(usize, usize)> = Vec::with_capacity(pairs.len());
-        for &(node, a, b) in &pairs {
+        for &(node, _, a, b) in &pairs {
             let (ra, rb) = (lt.root(a).0, lt.root(b).0);
             if ra != rb {
                 mapped.push((ra.min(rb), ra.max(rb)));
@@ -412,9 +413,12 @@ pub(super) fn distinct_convs(convs: &[(String, bool)]) -> Vec<(String, bool)> {
     out
 }
 
-/// Every (node, read-only value, read-write value) that one of `pending`'s dispatches binds
-/// (values as recorded, not mapped to their roots), without repeats.
-fn access_pairs(lt: &Lifetimes, pending: &[PendingStep]) -> Vec<(usize, usize, usize)> {
+/// Every (node, kernel entry, read-only value, read-write value) that one of `pending`'s
+/// dispatches binds (values as recorded, not mapped to their roots), without repeats.
+fn access_pairs(
+    lt: &Lifetimes,
+    pending: &[PendingStep],
+) -> Vec<(usize, &'static str, usize, usize)> {
     let nv = lt.intervals.len();
     let mut out = Vec::new();
     let (mut ro, mut rw) = (Vec::new(), Vec::new());
@@ -436,7 +440,7 @@ fn access_pairs(lt: &Lifetimes, pending: &[PendingStep]) -> Vec<(usize, usize, u
         }
         for &r in &ro {
             for &w in &rw {
-                out.push((p.node, r, w));
+                out.push((p.node, p.label, r, w));
             }
         }
     }
@@ -454,11 +458,11 @@ pub(super) fn conflicts(
     pending: &[PendingStep],
 ) -> Result<Vec<(usize, usize)>> {
     let mut out = Vec::new();
-    for (node, r, w) in access_pairs(lt, pending) {
+    for (node, label, r, w) in access_pairs(lt, pending) {
         let (r, w) = (lt.root(r).0, lt.root(w).0);
         if r == w {
             bail!(
-                "node '{}': a kernel binds {} both read-only and read-write",
+                "node '{}': kernel {label} binds {} both read-only and read-write",
                 g.nodes[node].name,
                 owner_name(g, lt.owner[r])
             );
