@@ -169,6 +169,8 @@ pub struct MemoryReport {
     pub prepared_raw_bytes: u64,
     /// CPU: the most the executor's buffer pool held.
     pub pool_peak_bytes: u64,
+    /// CPU: heap trims in the last run.
+    pub heap_trims: usize,
     /// Resident set when the benchmark started (the weights loaded), after the graph was
     /// built, after it was compiled, and the peak of the whole process so far at the end.
     pub rss_start: Option<u64>,
@@ -251,17 +253,18 @@ pub fn run_model(
         },
         event_voxel: rng.tensor(&[1, 5, h, w], 1.0),
     };
-    // reps == 0: only the profiled run (its total stands in for the timed median).
+    // The inputs are set once and held only by the program (a forward pass on inputs already
+    // in place, as the official benchmark times it). reps == 0: only the profiled run (its
+    // total stands in for the timed median).
+    runner.set_inputs_owned(inputs)?;
     let mut times_s = Vec::new();
     if reps > 0 {
-        runner.run(&inputs)?; // warm-up (pipelines, caches)
+        runner.program.run()?; // warm-up (pipelines, caches)
         for _ in 0..reps {
             let t = Instant::now();
-            runner.run(&inputs)?;
+            runner.program.run()?;
             times_s.push(t.elapsed().as_secs_f64());
         }
-    } else {
-        runner.set_inputs(&inputs)?;
     }
     let per_node = runner.program.profile()?;
     if reps == 0 {
@@ -324,6 +327,7 @@ pub fn run_model(
             prepared_bytes: st.prepared_bytes,
             prepared_raw_bytes: st.prepared_raw_bytes,
             pool_peak_bytes: st.pool_peak_bytes,
+            heap_trims: st.heap_trims,
             rss_start,
             rss_built,
             rss_compiled,
@@ -372,6 +376,7 @@ impl ModelBench {
                 "prepared_bytes": self.memory.prepared_bytes,
                 "prepared_raw_bytes": self.memory.prepared_raw_bytes,
                 "pool_peak_bytes": self.memory.pool_peak_bytes,
+                "heap_trims": self.memory.heap_trims,
                 "rss_start_bytes": self.memory.rss_start,
                 "rss_built_bytes": self.memory.rss_built,
                 "rss_compiled_bytes": self.memory.rss_compiled,
@@ -426,12 +431,13 @@ impl ModelBench {
         let m = &self.memory;
         if self.backend.starts_with("cpu") {
             println!(
-                "  cpu memory: loaded weights {} ({} of the graph's weights shared with them), prepared {} (raw weights only prepared nodes read: {}), pool peak {}",
+                "  cpu memory: loaded weights {} ({} of the graph's weights shared with them), prepared {} (raw weights only prepared nodes read: {}), pool peak {}, heap trims {}",
                 fmt_bytes(m.weights_bytes),
                 fmt_bytes(m.constants_shared_bytes),
                 fmt_bytes(m.prepared_bytes),
                 fmt_bytes(m.prepared_raw_bytes),
-                fmt_bytes(m.pool_peak_bytes)
+                fmt_bytes(m.pool_peak_bytes),
+                m.heap_trims
             );
         }
         let rss = |r: Option<u64>| r.map_or("?".to_string(), fmt_bytes);

@@ -9,7 +9,19 @@
 //! buffers of at least 32 MiB (smaller ones malloc reuses anyway) and only what fits under the
 //! run's live peak so far (live + pooled <= peak, trimmed when new outputs grow the live set),
 //! so the memory held never exceeds the live peak the run reports. A pooled buffer is zero-filled before reuse unless
-//! the op writes every output value ([`super::Op::cpu_writes_all`]).
+//! the op writes every output value ([`super::Op::cpu_writes_all`]). A buffer whose length no
+//! later node's output has is freed, not pooled (the 39-79 MiB buffers of the encoders and
+//! the 3-D stage are otherwise held through the GRU iterations, where nothing takes them).
+//!
+//! Smaller values live on malloc's heap, which keeps freed memory for reuse (no page faults)
+//! but does not give it back: at 480x640 the heap held 117 MiB of freed values when the 3-D
+//! stage's live set peaked. Before a node whose live set, with the pool and an estimate of
+//! the heap's freed bytes (the resident set, read from `/proc/self/statm`, less what the run
+//! holds and the resident base it started with), would exceed the run's planned live peak
+//! by more than a margin, the heap is trimmed (`malloc_trim`, glibc only; elsewhere nothing
+//! is trimmed). That is about 50 times in a 480x640 run of 654 nodes, where the resident
+//! peak is made, instead of after every node, which cost 15-25 % of the forward pass in page
+//! faults on the 2-vCPU machine.
 //!
 //! A node whose op can run in place ([`super::Op::cpu_in_place_ok`]: instance norm) and whose
 //! input 0 is a value it reads for the last time, of the output's shape, writes its output
@@ -46,6 +58,8 @@ pub struct CpuRun {
     pub pool_peak_bytes: u64,
     /// [`Prep::PerRun`]: the most bytes of prepared values held at once.
     pub prepared_peak_bytes: u64,
+    /// How many times the heap was trimmed (module docs).
+    pub heap_trims: usize,
     /// Wall-clock seconds of every node.
     pub node_seconds: Vec<f64>,
 }
@@ -179,8 +193,11 @@ fn run_pooled(
     let (mut prepared_live, mut prepared_peak) = (0u64, 0u64);
     let mut pool = Pool {
         min_bytes: pool_min,
+        last_take: last_takes(g),
         ..Pool::default()
     };
+    let high = planned_peak(g, &last);
+    let mut heap = Heap::default();
     for (ni, node) in g.nodes.iter().enumerate() {
         let t0 = std::time::Instant::now();
         // In place (Op::cpu_in_place_ok): the output takes over input 0's buffer, which this
@@ -209,18 +226,36 @@ fn run_pooled(
             vec![t]
         } else {
             let writes_all = node.op.cpu_writes_all();
-            let mut outs: Vec<Tensor> = node
-                .outputs
-                .iter()
-                .map(|&o| pool.take(g.shape(o), writes_all))
-                .collect();
-            // The new outputs count as live: keep live + pooled within the peak so far.
+            // The new outputs count as live: keep live + pooled within the peak so far. Pooled
+            // buffers are taken first and the pool trimmed before fresh ones are allocated,
+            // so a fresh output never coexists with a buffer the pool no longer has room for.
             let out_bytes: u64 = node
                 .outputs
                 .iter()
                 .map(|&o| g.tensors[o.idx()].bytes())
                 .sum();
+            let pooled: Vec<Option<Tensor>> = node
+                .outputs
+                .iter()
+                .map(|&o| pool.take_pooled(g.shape(o), writes_all))
+                .collect();
             pool.trim(peak.saturating_sub(live + out_bytes));
+            // Resident now: the live values, the pool and the pooled buffers just taken.
+            let taken: u64 = pooled
+                .iter()
+                .flatten()
+                .map(|t| t.data.len() as u64 * 4)
+                .sum();
+            heap.before_node(
+                live + pool.bytes + taken,
+                live + pool.bytes + out_bytes,
+                high,
+            );
+            let mut outs: Vec<Tensor> = pooled
+                .into_iter()
+                .zip(&node.outputs)
+                .map(|(t, &o)| t.unwrap_or_else(|| Tensor::zeros(g.shape(o))))
+                .collect();
             {
                 let ins: Vec<&Tensor> = node
                     .inputs
@@ -278,7 +313,7 @@ fn run_pooled(
                 TensorKind::Value => {
                     if let Some(v) = vals.remove(&t) {
                         live -= g.tensors[t.idx()].bytes();
-                        pool.put(v.data, peak.saturating_sub(live));
+                        pool.put(v.data, peak.saturating_sub(live), ni);
                     }
                 }
             }
@@ -289,8 +324,120 @@ fn run_pooled(
         peak_bytes: peak,
         pool_peak_bytes: pool.peak,
         prepared_peak_bytes: prepared_peak,
+        heap_trims: heap.trims,
         node_seconds,
     })
+}
+
+/// The live bytes the run will peak at: its accounting (inputs live until their last reader,
+/// a node's outputs live from it until their last reader) without running anything.
+fn planned_peak(g: &Graph, last: &[usize]) -> u64 {
+    let mut live: u64 = g
+        .input_ids()
+        .iter()
+        .map(|i| g.tensors[i.idx()].bytes())
+        .sum();
+    let mut high = live;
+    for (ni, node) in g.nodes.iter().enumerate() {
+        live += node
+            .outputs
+            .iter()
+            .map(|&o| g.tensors[o.idx()].bytes())
+            .sum::<u64>();
+        high = high.max(live);
+        let mut done = Vec::new();
+        for &t in node.inputs.iter().chain(&node.outputs) {
+            if last[t.idx()] != ni || done.contains(&t) {
+                continue;
+            }
+            done.push(t);
+            if !matches!(g.tensors[t.idx()].kind, TensorKind::Constant(_)) {
+                live -= g.tensors[t.idx()].bytes();
+            }
+        }
+    }
+    high
+}
+
+/// The last node with an output of each length (values).
+fn last_takes(g: &Graph) -> HashMap<usize, usize> {
+    let mut last = HashMap::new();
+    for (ni, node) in g.nodes.iter().enumerate() {
+        for &o in &node.outputs {
+            last.insert(crate::tensor::numel(g.shape(o)), ni);
+        }
+    }
+    last
+}
+
+/// Resident bytes beyond what the run accounts for (malloc's freed heap memory) that make a
+/// trim worth its page faults, where the live set nears its peak (see the module docs).
+const TRIM_MIN_BYTES: u64 = 8 << 20;
+
+/// How far past the planned live peak the resident set may go before a trim. Measured at
+/// 480x640 on the 2-vCPU AVX2 machine (`bench model --backend cpu`, peak RSS, trims per run):
+/// margin 32 MiB with a 16 MiB minimum 512-514 MiB, 24-27 trims; 16 / 8 MiB 504 MiB, 43-54;
+/// 8 / 8 MiB 502 MiB, 85. A trim costs the page faults of the memory it gives back when the
+/// heap is used again (about 2-4 % of the forward pass at 16 / 8 MiB, within the machine's
+/// noise in those runs).
+const TRIM_MARGIN_BYTES: u64 = 16 << 20;
+
+/// malloc's freed heap memory, measured (module docs), and the trims made.
+#[derive(Default)]
+struct Heap {
+    /// The resident set at the first node (after a trim), less the bytes the run held then;
+    /// `None` before it, or where the resident set cannot be read.
+    base: Option<u64>,
+    started: bool,
+    /// The excess over `base` that the last trim left (memory malloc could not give back).
+    slack: u64,
+    trims: usize,
+}
+
+impl Heap {
+    /// Before a node allocates its outputs: `held` bytes of values and pooled buffers, `next`
+    /// with its outputs, `high` the run's planned live peak. Trims the heap when the resident
+    /// set holds at least [`TRIM_MIN_BYTES`] more beyond `held` and the base than the last
+    /// trim left, and that excess would carry the node more than [`TRIM_MARGIN_BYTES`] past
+    /// `high`. The first node's call trims what earlier runs left and takes the base.
+    fn before_node(&mut self, held: u64, next: u64, high: u64) {
+        if !self.started {
+            self.started = true;
+            self.trim();
+            self.base = resident_bytes().map(|r| r.saturating_sub(held));
+            return;
+        }
+        let (Some(base), Some(rss)) = (self.base, resident_bytes()) else {
+            return;
+        };
+        let excess = rss.saturating_sub(base + held);
+        if excess >= self.slack + TRIM_MIN_BYTES && next + excess > high + TRIM_MARGIN_BYTES {
+            self.trim();
+            self.slack = resident_bytes().map_or(0, |r| r.saturating_sub(base + held));
+        }
+    }
+
+    /// Give the heap's freed memory back to the operating system.
+    fn trim(&mut self) {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        {
+            // SAFETY: malloc_trim only releases memory malloc holds free; no pointer changes.
+            unsafe {
+                libc::malloc_trim(0);
+            }
+            self.trims += 1;
+        }
+    }
+}
+
+/// The process's resident set (`/proc/self/statm`), where trimming can lower it (glibc).
+fn resident_bytes() -> Option<u64> {
+    if !cfg!(all(target_os = "linux", target_env = "gnu")) {
+        return None;
+    }
+    let s = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: u64 = s.split_whitespace().nth(1)?.parse().ok()?;
+    Some(pages * 4096)
 }
 
 /// The tensor `i` a node reads: a constant, a graph input or a value produced earlier.
@@ -323,26 +470,32 @@ struct Pool {
     min_bytes: u64,
     /// Most bytes held at once.
     peak: u64,
+    /// Length -> the last node with an output of it ([`last_takes`]); a length missing is
+    /// never pooled.
+    last_take: HashMap<usize, usize>,
 }
 
 impl Pool {
-    /// A buffer for an output of `shape`: a pooled one of the same length (zero-filled unless
-    /// `writes_all`), else a fresh zeroed one.
-    fn take(&mut self, shape: &[usize], writes_all: bool) -> Tensor {
+    /// A pooled buffer for an output of `shape` (zero-filled unless `writes_all`), if one of
+    /// its length is held.
+    fn take_pooled(&mut self, shape: &[usize], writes_all: bool) -> Option<Tensor> {
         let n = crate::tensor::numel(shape);
-        match self.free.get_mut(&n).and_then(|v| v.pop()) {
-            Some(mut data) => {
-                self.bytes -= n as u64 * 4;
-                if !writes_all {
-                    data.fill(0.0);
-                }
-                Tensor {
-                    shape: shape.to_vec(),
-                    data,
-                }
-            }
-            None => Tensor::zeros(shape),
+        let mut data = self.free.get_mut(&n).and_then(|v| v.pop())?;
+        self.bytes -= n as u64 * 4;
+        if !writes_all {
+            data.fill(0.0);
         }
+        Some(Tensor {
+            shape: shape.to_vec(),
+            data,
+        })
+    }
+
+    /// [`Self::take_pooled`], else a fresh zeroed buffer.
+    #[cfg(test)]
+    fn take(&mut self, shape: &[usize], writes_all: bool) -> Tensor {
+        self.take_pooled(shape, writes_all)
+            .unwrap_or_else(|| Tensor::zeros(shape))
     }
 
     /// Free pooled buffers until the pool holds at most `room` bytes.
@@ -356,16 +509,19 @@ impl Pool {
         }
     }
 
-    /// Keep `data` if it is at least `min_bytes` and the pool then holds at most `room`
-    /// bytes; else free it.
-    fn put(&mut self, data: Vec<f32>, room: u64) {
+    /// Keep `data` if it is at least `min_bytes`, a node after `node` has an output of its
+    /// length and the pool then holds at most `room` bytes; else free it. Returns whether it
+    /// was kept.
+    fn put(&mut self, data: Vec<f32>, room: u64, node: usize) -> bool {
         let b = data.len() as u64 * 4;
-        if b == 0 || b < self.min_bytes || self.bytes + b > room {
-            return;
+        let wanted = self.last_take.get(&data.len()).is_some_and(|&l| l > node);
+        if b == 0 || b < self.min_bytes || self.bytes + b > room || !wanted {
+            return false;
         }
         self.bytes += b;
         self.peak = self.peak.max(self.bytes);
         self.free.entry(data.len()).or_default().push(data);
+        true
     }
 }
 
@@ -571,26 +727,33 @@ mod tests {
     fn pool_reuses_by_length_within_its_room() {
         let n = 1000;
         let room = 3 * 4000;
+        // Every length is taken again up to node 10; a length not taken after node 3 (7) is
+        // never kept after it.
         let mut p = Pool {
             min_bytes: 4000,
+            last_take: HashMap::from([(6, 10), (n, 10), (2 * n + 1, 10), (n + 7, 3)]),
             ..Pool::default()
         };
-        p.put(vec![5.0; 6], room); // below the pool's minimum: freed
+        assert!(!p.put(vec![5.0; 6], room, 0)); // below the pool's minimum: freed
         assert_eq!(p.bytes, 0);
-        p.put(vec![5.0; n], room);
-        p.put(vec![6.0; 2 * n + 1], room); // over the room with the first: freed
+        assert!(!p.put(vec![5.0; n + 7], room, 3)); // no later output of its length: freed
+        assert!(!p.put(vec![5.0; 5 * n], room, 0)); // no output of its length at all
+        assert_eq!(p.bytes, 0);
+        assert!(p.put(vec![5.0; n], room, 0));
+        assert!(!p.put(vec![6.0; 2 * n + 1], room, 0)); // over the room with the first: freed
         assert_eq!(p.bytes, 4000);
+        assert!(p.take_pooled(&[n + 1], true).is_none());
         let z = p.take(&[n / 8, 8], false);
         assert_eq!(z.shape, [n / 8, 8]);
         assert!(z.data.len() == n && z.data.iter().all(|&v| v == 0.0));
         assert_eq!(p.bytes, 0);
-        p.put(z.data, room);
+        p.put(z.data, room, 1);
         let s = p.take(&[8, n / 8], true);
         assert_eq!(s.data.len(), n);
         let fresh = p.take(&[n], true);
         assert!(fresh.data.iter().all(|&v| v == 0.0));
-        p.put(s.data, room);
-        p.put(fresh.data, room);
+        p.put(s.data, room, 2);
+        p.put(fresh.data, room, 2);
         assert_eq!(p.bytes, 8000);
         p.trim(4500);
         assert_eq!(p.bytes, 4000);
@@ -651,5 +814,21 @@ mod tests {
             &[&dv, &ev],
         );
         assert_eq!(r.values[&f].data, fv.data);
+        // The live peak: the same without the pool, and as planned before the run.
+        let unpooled = run_pooled(
+            &g,
+            &HashMap::from([(x, xv.clone())]),
+            &Prep::Off,
+            &[],
+            None,
+            u64::MAX,
+        )
+        .unwrap();
+        assert_eq!(unpooled.values[&f].data, fv.data);
+        assert_eq!(r.peak_bytes, unpooled.peak_bytes);
+        assert_eq!(planned_peak(&g, &last_uses(&g, &[])), r.peak_bytes);
+        // The first node trims what came before (glibc).
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        assert!(r.heap_trims >= 1);
     }
 }

@@ -84,6 +84,9 @@ pub struct ProgramStats {
     pub prepared_raw_bytes: u64,
     /// CPU: the most bytes the executor's buffer pool held during the last run.
     pub pool_peak_bytes: u64,
+    /// CPU: how many times the last run gave malloc's freed heap memory back
+    /// ([`super::cpu`]'s module docs).
+    pub heap_trims: usize,
     pub dispatches: usize,
     /// GPU: bytes of activations the nodes read and write per run (see
     /// [`super::plan::PlanReport::traffic_bytes`]); 0 on the CPU.
@@ -104,6 +107,7 @@ enum Inner {
         values: HashMap<TensorId, Tensor>,
         peak: u64,
         pool_peak: u64,
+        heap_trims: usize,
         /// Prep::PerRun: the most bytes of prepared values held at once in the last run.
         prepared_peak: u64,
     },
@@ -182,6 +186,7 @@ impl Program {
                 values: HashMap::new(),
                 peak: 0,
                 pool_peak: 0,
+                heap_trims: 0,
                 prepared_peak: 0,
             },
             Backend::Gpu(gpu) => Inner::Gpu(GpuProgram::compile(gpu.clone(), &exec, &opts)?),
@@ -223,6 +228,18 @@ impl Program {
         Ok(())
     }
 
+    /// [`Self::set_input`], moving `t` into the program on the CPU (no copy).
+    pub fn set_input_owned(&mut self, id: TensorId, t: Tensor) -> Result<()> {
+        self.graph.check_input(id, &t.shape)?;
+        match &mut self.inner {
+            Inner::Cpu { inputs, .. } => {
+                inputs.insert(id, t);
+            }
+            Inner::Gpu(p) => p.set_input(id, &t.data)?,
+        }
+        Ok(())
+    }
+
     /// Set an input from a tensor on the device (see [`crate::gpu::DeviceTensor`]): a
     /// device-to-device copy, no CPU round trip (GPU backend only).
     pub fn set_input_device(&mut self, id: TensorId, t: &crate::gpu::DeviceTensor) -> Result<()> {
@@ -248,6 +265,7 @@ impl Program {
             values,
             peak,
             pool_peak,
+            heap_trims,
             prepared_peak,
         } = &mut self.inner
         else {
@@ -257,6 +275,7 @@ impl Program {
         *values = r.values;
         *peak = r.peak_bytes;
         *pool_peak = r.pool_peak_bytes;
+        *heap_trims = r.heap_trims;
         *prepared_peak = r.prepared_peak_bytes;
         Ok(r.node_seconds)
     }
@@ -370,6 +389,7 @@ impl Program {
             Inner::Cpu {
                 peak,
                 pool_peak,
+                heap_trims,
                 prepared,
                 prepared_peak,
                 ..
@@ -387,6 +407,7 @@ impl Program {
                     _ => 0,
                 },
                 pool_peak_bytes: *pool_peak,
+                heap_trims: *heap_trims,
                 dispatches: self.graph.nodes.len(),
                 traffic_bytes: 0,
                 in_place_values: 0,
@@ -401,6 +422,7 @@ impl Program {
                 prepared_bytes: 0,
                 prepared_raw_bytes: 0,
                 pool_peak_bytes: 0,
+                heap_trims: 0,
                 dispatches: p.stats.dispatches,
                 traffic_bytes: p.stats.traffic_bytes,
                 in_place_values: p.stats.in_place_values,

@@ -420,6 +420,17 @@ impl Runner {
         self.program.set_input(m.event_voxel, &inputs.event_voxel)
     }
 
+    /// [`Self::set_inputs`], moving the tensors into the program where it keeps them on the
+    /// host (the CPU backend: no second copy).
+    pub fn set_inputs_owned(&mut self, inputs: Inputs) -> Result<()> {
+        let m = &self.model;
+        self.program.set_input_owned(m.image, inputs.image)?;
+        self.program
+            .set_input_owned(m.event_stack, inputs.event_stack)?;
+        self.program
+            .set_input_owned(m.event_voxel, inputs.event_voxel)
+    }
+
     pub fn run(&mut self, inputs: &Inputs) -> Result<Outputs> {
         self.set_inputs(inputs)?;
         let m = &self.model;

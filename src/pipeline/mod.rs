@@ -753,12 +753,25 @@ impl Device {
                 };
                 times.region = t.elapsed();
                 let t = Instant::now();
-                runner
-                    .set_inputs(net_in.as_ref().unwrap_or(&full))
-                    .context("network")?;
+                // Moved into the program where nothing else needs them (no second host copy
+                // on the CPU backend).
+                let keep = self.readback.inputs;
+                inputs = match net_in {
+                    Some(n) => {
+                        runner.set_inputs_owned(n).context("network")?;
+                        keep.then_some(full)
+                    }
+                    None if keep => {
+                        runner.set_inputs(&full).context("network")?;
+                        Some(full)
+                    }
+                    None => {
+                        runner.set_inputs_owned(full).context("network")?;
+                        None
+                    }
+                };
                 times.upload = t.elapsed();
                 warped_frame = warped;
-                inputs = self.readback.inputs.then_some(full);
             }
             Work::Gpu {
                 events,
