@@ -21,7 +21,8 @@
 //! by more than a margin, the heap is trimmed (`malloc_trim`, glibc only; elsewhere nothing
 //! is trimmed). That is about 50 times in a 480x640 run of 654 nodes, where the resident
 //! peak is made, instead of after every node, which cost 15-25 % of the forward pass in page
-//! faults on the 2-vCPU machine.
+//! faults on the 2-vCPU machine. A run whose planned live peak is under 64 MiB never trims
+//! (a trim is process-wide; small graphs gain nothing from it).
 //!
 //! A node whose op can run in place ([`super::Op::cpu_in_place_ok`]: instance norm) and whose
 //! input 0 is a value it reads for the last time, of the output's shape, writes its output
@@ -197,7 +198,7 @@ fn run_pooled(
         ..Pool::default()
     };
     let high = planned_peak(g, &last);
-    let mut heap = Heap::default();
+    let mut heap = Heap::new(high);
     for (ni, node) in g.nodes.iter().enumerate() {
         let t0 = std::time::Instant::now();
         // In place (Op::cpu_in_place_ok): the output takes over input 0's buffer, which this
@@ -382,9 +383,16 @@ const TRIM_MIN_BYTES: u64 = 8 << 20;
 /// noise in those runs).
 const TRIM_MARGIN_BYTES: u64 = 16 << 20;
 
+/// Runs whose planned live peak is below this never trim: what a trim gives back there is
+/// small, and a trim is process-wide (tests and other programs running side by side in the
+/// process would fault their heap memory in again).
+const TRIM_MIN_PEAK_BYTES: u64 = 64 << 20;
+
 /// malloc's freed heap memory, measured (module docs), and the trims made.
 #[derive(Default)]
 struct Heap {
+    /// Whether this run trims at all ([`TRIM_MIN_PEAK_BYTES`]).
+    enabled: bool,
     /// The resident set at the first node (after a trim), less the bytes the run held then;
     /// `None` before it, or where the resident set cannot be read.
     base: Option<u64>,
@@ -395,12 +403,22 @@ struct Heap {
 }
 
 impl Heap {
+    /// For a run whose planned live peak is `high`.
+    fn new(high: u64) -> Heap {
+        Heap {
+            enabled: high >= TRIM_MIN_PEAK_BYTES,
+            ..Heap::default()
+        }
+    }
+
     /// Before a node allocates its outputs: `held` bytes of values and pooled buffers, `next`
-    /// with its outputs, `high` the run's planned live peak. Trims the heap when the resident
-    /// set holds at least [`TRIM_MIN_BYTES`] more beyond `held` and the base than the last
-    /// trim left, and that excess would carry the node more than [`TRIM_MARGIN_BYTES`] past
-    /// `high`. The first node's call trims what earlier runs left and takes the base.
+    /// with its outputs, `high` the run's planned live peak. Trims the heap where
+    /// [`Self::wants_trim`] says so. The first node's call trims what earlier runs left and
+    /// takes the base.
     fn before_node(&mut self, held: u64, next: u64, high: u64) {
+        if !self.enabled {
+            return;
+        }
         if !self.started {
             self.started = true;
             self.trim();
@@ -411,10 +429,18 @@ impl Heap {
             return;
         };
         let excess = rss.saturating_sub(base + held);
-        if excess >= self.slack + TRIM_MIN_BYTES && next + excess > high + TRIM_MARGIN_BYTES {
+        if self.wants_trim(excess, next, high) {
             self.trim();
             self.slack = resident_bytes().map_or(0, |r| r.saturating_sub(base + held));
         }
+    }
+
+    /// Whether `excess` resident bytes beyond what the run holds and its base call for a
+    /// trim before a node that brings the live set and pool to `next`: at least
+    /// [`TRIM_MIN_BYTES`] more than the last trim left, and enough to carry the node more than
+    /// [`TRIM_MARGIN_BYTES`] past `high`.
+    fn wants_trim(&self, excess: u64, next: u64, high: u64) -> bool {
+        excess >= self.slack + TRIM_MIN_BYTES && next + excess > high + TRIM_MARGIN_BYTES
     }
 
     /// Give the heap's freed memory back to the operating system.
@@ -761,6 +787,38 @@ mod tests {
         assert_eq!(p.bytes, 0);
     }
 
+    /// The trim decision: only a run with a large planned peak trims, only an excess of
+    /// TRIM_MIN_BYTES beyond the last trim's slack, and only where it would carry the node
+    /// past the planned peak by more than the margin.
+    #[test]
+    fn heap_trims_only_where_the_excess_passes_the_peak() {
+        const MIB: u64 = 1 << 20;
+        assert!(!Heap::new(TRIM_MIN_PEAK_BYTES - 1).enabled);
+        let mut h = Heap::new(TRIM_MIN_PEAK_BYTES);
+        assert!(h.enabled);
+        let high = 300 * MIB;
+        // Far below the peak: never, however large the excess.
+        assert!(!h.wants_trim(100 * MIB, 100 * MIB, high));
+        // At the peak: an excess within the margin stays, one past it is trimmed.
+        assert!(!h.wants_trim(TRIM_MARGIN_BYTES, high, high));
+        assert!(h.wants_trim(TRIM_MARGIN_BYTES + TRIM_MIN_BYTES, high, high));
+        // An excess below TRIM_MIN_BYTES is never worth a trim.
+        assert!(!h.wants_trim(TRIM_MIN_BYTES - 1, high + TRIM_MARGIN_BYTES, high));
+        // What the last trim could not give back does not count.
+        h.slack = 40 * MIB;
+        assert!(!h.wants_trim(
+            40 * MIB + TRIM_MIN_BYTES - 1,
+            high + TRIM_MARGIN_BYTES,
+            high
+        ));
+        assert!(h.wants_trim(40 * MIB + TRIM_MIN_BYTES, high + TRIM_MARGIN_BYTES, high));
+        // A disabled run reads nothing and trims nothing.
+        let mut off = Heap::new(MIB);
+        off.before_node(0, 10 * high, high);
+        off.before_node(0, 10 * high, high);
+        assert!(!off.started && off.trims == 0);
+    }
+
     /// A chain whose values are freed and their buffers reused (same shapes, including an
     /// accumulating op after a writes-all one) gives the values of running each op alone on
     /// fresh zeroed outputs, and the reported live peak is unchanged by the pool.
@@ -827,8 +885,7 @@ mod tests {
         assert_eq!(unpooled.values[&f].data, fv.data);
         assert_eq!(r.peak_bytes, unpooled.peak_bytes);
         assert_eq!(planned_peak(&g, &last_uses(&g, &[])), r.peak_bytes);
-        // The first node trims what came before (glibc).
-        #[cfg(all(target_os = "linux", target_env = "gnu"))]
-        assert!(r.heap_trims >= 1);
+        // A run this small never trims (TRIM_MIN_PEAK_BYTES).
+        assert_eq!(r.heap_trims, 0);
     }
 }
