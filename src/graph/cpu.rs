@@ -16,7 +16,7 @@
 //! Smaller values live on malloc's heap, which keeps freed memory for reuse (no page faults)
 //! but does not give it back: at 480x640 the heap held 117 MiB of freed values when the 3-D
 //! stage's live set peaked. Before a node whose live set, with the pool and an estimate of
-//! the heap's freed bytes (the resident set, read from `/proc/self/statm`, less what the run
+//! the heap's freed bytes (the resident set, read from `/proc/self/status`, less what the run
 //! holds and the resident base it started with), would exceed the run's planned live peak
 //! by more than a margin, the heap is trimmed (`malloc_trim`, glibc only; elsewhere nothing
 //! is trimmed). That is about 50 times in a 480x640 run of 654 nodes, where the resident
@@ -197,7 +197,7 @@ fn run_pooled(
         last_take: last_takes(g),
         ..Pool::default()
     };
-    let high = planned_peak(g, &last);
+    let high = planned_peak(g, keep)?;
     let mut heap = Heap::new(high);
     for (ni, node) in g.nodes.iter().enumerate() {
         let t0 = std::time::Instant::now();
@@ -330,34 +330,12 @@ fn run_pooled(
     })
 }
 
-/// The live bytes the run will peak at: its accounting (inputs live until their last reader,
-/// a node's outputs live from it until their last reader) without running anything.
-fn planned_peak(g: &Graph, last: &[usize]) -> u64 {
-    let mut live: u64 = g
-        .input_ids()
-        .iter()
-        .map(|i| g.tensors[i.idx()].bytes())
-        .sum();
-    let mut high = live;
-    for (ni, node) in g.nodes.iter().enumerate() {
-        live += node
-            .outputs
-            .iter()
-            .map(|&o| g.tensors[o.idx()].bytes())
-            .sum::<u64>();
-        high = high.max(live);
-        let mut done = Vec::new();
-        for &t in node.inputs.iter().chain(&node.outputs) {
-            if last[t.idx()] != ni || done.contains(&t) {
-                continue;
-            }
-            done.push(t);
-            if !matches!(g.tensors[t.idx()].kind, TensorKind::Constant(_)) {
-                live -= g.tensors[t.idx()].bytes();
-            }
-        }
-    }
-    high
+/// The live bytes the run will peak at, before it runs: the memory plan's lifetimes (the same
+/// as this executor's: inputs live until their last reader, a node's outputs from it until
+/// theirs, `keep` to the end; no binding limit on the CPU).
+fn planned_peak(g: &Graph, keep: &[TensorId]) -> Result<u64> {
+    let lt = super::plan::lifetimes(g, keep, u64::MAX)?;
+    Ok(super::plan::live_peak(&lt.planned_intervals()))
 }
 
 /// The last node with an output of each length (values).
@@ -391,7 +369,7 @@ const TRIM_MIN_PEAK_BYTES: u64 = 64 << 20;
 /// malloc's freed heap memory, measured (module docs), and the trims made.
 #[derive(Default)]
 struct Heap {
-    /// Whether this run trims at all ([`TRIM_MIN_PEAK_BYTES`]).
+    /// Whether this run trims at all (glibc, [`TRIM_MIN_PEAK_BYTES`]).
     enabled: bool,
     /// The resident set at the first node (after a trim), less the bytes the run held then;
     /// `None` before it, or where the resident set cannot be read.
@@ -406,7 +384,8 @@ impl Heap {
     /// For a run whose planned live peak is `high`.
     fn new(high: u64) -> Heap {
         Heap {
-            enabled: high >= TRIM_MIN_PEAK_BYTES,
+            enabled: cfg!(all(target_os = "linux", target_env = "gnu"))
+                && high >= TRIM_MIN_PEAK_BYTES,
             ..Heap::default()
         }
     }
@@ -456,14 +435,9 @@ impl Heap {
     }
 }
 
-/// The process's resident set (`/proc/self/statm`), where trimming can lower it (glibc).
+/// The process's resident set ([`crate::bench::process_rss`]).
 fn resident_bytes() -> Option<u64> {
-    if !cfg!(all(target_os = "linux", target_env = "gnu")) {
-        return None;
-    }
-    let s = std::fs::read_to_string("/proc/self/statm").ok()?;
-    let pages: u64 = s.split_whitespace().nth(1)?.parse().ok()?;
-    Some(pages * 4096)
+    crate::bench::process_rss().map(|(rss, _)| rss)
 }
 
 /// The tensor `i` a node reads: a constant, a graph input or a value produced earlier.
@@ -795,7 +769,10 @@ mod tests {
         const MIB: u64 = 1 << 20;
         assert!(!Heap::new(TRIM_MIN_PEAK_BYTES - 1).enabled);
         let mut h = Heap::new(TRIM_MIN_PEAK_BYTES);
-        assert!(h.enabled);
+        assert_eq!(
+            h.enabled,
+            cfg!(all(target_os = "linux", target_env = "gnu"))
+        );
         let high = 300 * MIB;
         // Far below the peak: never, however large the excess.
         assert!(!h.wants_trim(100 * MIB, 100 * MIB, high));
@@ -843,16 +820,19 @@ mod tests {
             .unwrap();
         g.mark_output(f);
         let xv = rng.tensor(&[1, 2, 4, 6, 6], 1.0);
+        let run_with = |pool_min| {
+            run_pooled(
+                &g,
+                &HashMap::from([(x, xv.clone())]),
+                &Prep::Off,
+                &[],
+                None,
+                pool_min,
+            )
+            .unwrap()
+        };
         // Every buffer may be pooled.
-        let r = run_pooled(
-            &g,
-            &HashMap::from([(x, xv.clone())]),
-            &Prep::Off,
-            &[],
-            None,
-            1,
-        )
-        .unwrap();
+        let r = run_with(1);
         let wv = match &g.tensors[w.idx()].kind {
             TensorKind::Constant(c) => c.clone(),
             _ => unreachable!(),
@@ -873,18 +853,10 @@ mod tests {
         );
         assert_eq!(r.values[&f].data, fv.data);
         // The live peak: the same without the pool, and as planned before the run.
-        let unpooled = run_pooled(
-            &g,
-            &HashMap::from([(x, xv.clone())]),
-            &Prep::Off,
-            &[],
-            None,
-            u64::MAX,
-        )
-        .unwrap();
+        let unpooled = run_with(u64::MAX);
         assert_eq!(unpooled.values[&f].data, fv.data);
         assert_eq!(r.peak_bytes, unpooled.peak_bytes);
-        assert_eq!(planned_peak(&g, &last_uses(&g, &[])), r.peak_bytes);
+        assert_eq!(planned_peak(&g, &[]).unwrap(), r.peak_bytes);
         // A run this small never trims (TRIM_MIN_PEAK_BYTES).
         assert_eq!(r.heap_trims, 0);
     }
