@@ -108,14 +108,18 @@ impl Act {
                     m
                 }
             }
-            Act::Tanh => (x as f64).tanh() as f32,
-            Act::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
+            Act::Tanh => tanh_f64(x as f64) as f32,
+            // exp_f64 clamps its argument: sigmoid(-800) is then 1 / (1 + e^708), 0 in f32
+            // as the true value is
+            Act::Sigmoid => (1.0 / (1.0 + exp_f64(-(x as f64)))) as f32,
         }
     }
     /// `apply` over a slice, with the activation chosen once outside the loop so that the
     /// piecewise-linear ones compile to branch-free vector code (a sign branch per value
-    /// mispredicts on real data: ~10x slower). Same results as `apply`.
-    #[inline]
+    /// mispredicts on real data: ~10x slower), and the transcendental ones to vector code
+    /// too (`exp_f64` is plain arithmetic). Same results as `apply`. Always inlined, so that
+    /// inside [`simd::with`] it runs at that path's vector width.
+    #[inline(always)]
     pub fn apply_slice(self, y: &mut [f32]) {
         match self {
             Act::None => {}
@@ -125,7 +129,8 @@ impl Act {
                 *v = if x >= 0.0 { x } else { x * a };
             }),
             Act::Mish => y.iter_mut().for_each(|v| *v = Act::Mish.apply(*v)),
-            _ => y.iter_mut().for_each(|v| *v = self.apply(*v)),
+            Act::Tanh => y.iter_mut().for_each(|v| *v = Act::Tanh.apply(*v)),
+            Act::Sigmoid => y.iter_mut().for_each(|v| *v = Act::Sigmoid.apply(*v)),
         }
     }
 }
@@ -175,6 +180,27 @@ pub fn exp_f64(x: f64) -> f64 {
     let ki = (t.to_bits() as i64).wrapping_sub(SHIFTER.to_bits() as i64);
     let scale = f64::from_bits(((ki + 1023) as u64) << 52);
     p * scale
+}
+
+/// `tanh(x)` in f64 with plain arithmetic (no libm call, no branch: it vectorises), within
+/// 1e-14 relative of libm's everywhere (test `tanh_and_sigmoid_match_libm`), far below f32
+/// rounding: its callers round to f32.
+///
+/// `|x| < TANH_SMALL`: the odd Taylor polynomial to `x^9` (the next term is below 1e-17
+/// relative there); above it `1 - 2 / (e^{2|x|} + 1)` (no cancellation left that matters:
+/// the absolute error ~3e-16 is under 1e-14 relative at `|x| >= TANH_SMALL`), the sign put
+/// back last. `e^{2|x|}` saturates through `exp_f64`'s clamp, giving 1; NaN stays NaN.
+#[inline(always)]
+pub fn tanh_f64(x: f64) -> f64 {
+    const TANH_SMALL: f64 = 0.03;
+    let a = x.abs();
+    let a2 = a * a;
+    let small = a
+        * (1.0
+            + a2 * (-1.0 / 3.0 + a2 * (2.0 / 15.0 + a2 * (-17.0 / 315.0 + a2 * (62.0 / 2835.0)))));
+    let big = 1.0 - 2.0 / (exp_f64(2.0 * a) + 1.0);
+    let t = if a < TANH_SMALL { small } else { big };
+    t.copysign(x)
 }
 
 /// Small deterministic generator (splitmix64) for test inputs and benchmarks.
@@ -251,6 +277,87 @@ mod act_tests {
         // the clamp: finite, positive, monotone at the ends
         assert!(exp_f64(-1e6) > 0.0 && exp_f64(-1e6) <= exp_f64(-708.0));
         assert!(exp_f64(1e6).is_finite());
+    }
+
+    /// Tanh and sigmoid through `tanh_f64` / `exp_f64` against libm's f64 functions: within
+    /// 1e-14 relative in f64, and the f32 results within one f32 ulp of libm's rounded to f32
+    /// (the same bits but where the f64 value lies within ~1e-14 of an f32 rounding
+    /// boundary: none of the 400,013 here, bounded at 1 in 100,000), on random inputs of
+    /// every magnitude, the special values, and through `apply_slice` the same bits as
+    /// `apply`.
+    #[test]
+    fn tanh_and_sigmoid_match_libm() {
+        let mut rng = Rng::new(29);
+        let mut xs: Vec<f32> = (0..200_000).map(|_| rng.sym(25.0)).collect();
+        // every magnitude from 1e-30 to 1e30, both signs
+        xs.extend((0..200_000).map(|_| {
+            let m = 10f32.powf(rng.sym(30.0));
+            if rng.uniform() < 0.5 {
+                -m
+            } else {
+                m
+            }
+        }));
+        xs.extend([
+            0.0,
+            -0.0,
+            0.03,
+            -0.03,
+            0.029_999,
+            f32::MIN_POSITIVE,
+            1e-45,
+            -800.0,
+            800.0,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ]);
+        for x in [
+            0.0f64, -0.0, 1e-300, 0.029_999, 0.03, 0.5, 3.0, 19.0, 300.0, 1e300,
+        ] {
+            for x in [x, -x] {
+                let (t, want) = (tanh_f64(x), x.tanh());
+                assert!((t - want).abs() <= 1e-14 * want.abs(), "tanh({x:e}): {t:e}");
+                assert_eq!(t.to_bits() >> 63, want.to_bits() >> 63, "tanh({x:e}) sign");
+                let (s, want) = (1.0 / (1.0 + exp_f64(-x)), 1.0 / (1.0 + (-x).exp()));
+                // (below 1e-300 absolute: sigmoid(-1e300) is 1e-308 through the clamp, 0 in
+                // libm, 0 either way in f32)
+                assert!(
+                    (s - want).abs() <= 1e-14 * want + 1e-300,
+                    "sigmoid({x:e}): {s:e}"
+                );
+            }
+        }
+        assert!(tanh_f64(f64::NAN).is_nan() && Act::Sigmoid.apply(f32::NAN).is_nan());
+        for (act, libm) in [
+            (Act::Tanh, (|x: f64| x.tanh()) as fn(f64) -> f64),
+            (Act::Sigmoid, |x: f64| 1.0 / (1.0 + (-x).exp())),
+        ] {
+            let mut differ = 0usize;
+            for &x in &xs {
+                let (got, want) = (act.apply(x), libm(x as f64) as f32);
+                if got.to_bits() != want.to_bits() {
+                    differ += 1;
+                    let ulp = (want.abs().max(f32::MIN_POSITIVE) * f32::EPSILON) as f64;
+                    assert!(
+                        ((got - want) as f64).abs() <= ulp,
+                        "{act:?}({x:e}) = {got:e}, libm {want:e}"
+                    );
+                }
+            }
+            // measured: none of the 400,013 differ (so the CPU outputs kept their bytes)
+            eprintln!(
+                "{act:?}: {differ} of {} differ from libm's, rounded to f32",
+                xs.len()
+            );
+            assert!(differ * 100_000 < xs.len(), "{act:?}: {differ} differ");
+            let mut y = xs.clone();
+            act.apply_slice(&mut y);
+            for (x, v) in xs.iter().zip(&y) {
+                assert_eq!(v.to_bits(), act.apply(*x).to_bits(), "{act:?}({x:e})");
+            }
+        }
     }
 
     /// Mish with `exp_f64` against the f64 formula `x tanh(ln_1p(e^x))` rounded to
