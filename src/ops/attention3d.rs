@@ -20,7 +20,7 @@
 //! like a conv weight when the program is compiled) and let padded tokens take the bias,
 //! which equals the Linear of a zero token exactly.
 
-use super::conv::{self, conv_cpu, geo3, ConvBufs, Geo, WeightLayout};
+use super::conv::{self, geo3, ConvBufs, Geo, WeightLayout};
 use super::{want_rank, Act};
 use crate::error::Result;
 use crate::gpu::{grid, Kernel, Params};
@@ -188,16 +188,19 @@ impl Op for WindowAttention3d {
         let bias = &inputs[2].data;
         let vox = g.vox();
         let mut qkv = vec![0f32; g.n * 3 * g.c * vox];
-        conv_cpu(
+        // the bias added to each band of the projection while it is in cache
+        let epi = conv::Epi {
+            bias: Some(bias),
+            res: None,
+            act: Act::None,
+        };
+        conv::conv_cpu_epi(
             &Self::qkv_geo(&g),
             &inputs[0].data,
             &inputs[1].data,
+            epi,
             &mut qkv,
         );
-        qkv.par_chunks_mut(vox).enumerate().for_each(|(nc, row)| {
-            let b = bias[nc % (3 * g.c)];
-            row.iter_mut().for_each(|v| *v += b);
-        });
         let y = &mut outputs[0].data;
         for img in 0..g.n {
             let q_img = &qkv[img * 3 * g.c * vox..(img + 1) * 3 * g.c * vox];
@@ -524,7 +527,7 @@ mod tests {
         let vox = g.vox();
         let qkv_g = WindowAttention3d::qkv_geo(&g);
         let mut qkv = vec![0f32; 3 * 16 * vox];
-        conv_cpu(&qkv_g, &x.data, &w.data, &mut qkv);
+        conv::conv_cpu(&qkv_g, &x.data, &w.data, &mut qkv);
         for (i, v) in qkv.iter_mut().enumerate() {
             *v += b.data[i / vox];
         }

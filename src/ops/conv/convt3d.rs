@@ -162,6 +162,7 @@ pub(super) fn convt3d_cpu(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32]) {
                 wd,
                 BAND_VALUES,
                 None,
+                super::Epi::NONE,
                 fill,
             );
             let yb = &mut y[b * g.cout * vout..(b + 1) * g.cout * vout];

@@ -123,13 +123,16 @@ impl Epilogue {
         Ok(())
     }
 
-    /// `y = act(y + bias + residual)` on the CPU, bias and residual taken from `inputs`.
-    fn apply_cpu(&self, inputs: &[&Tensor], y: &mut [f32], cout: usize, plane: usize) {
-        let bias = self.bias.then(|| inputs[2].data.as_slice());
-        let res = self
-            .residual
-            .then(|| inputs[2 + self.bias as usize].data.as_slice());
-        epilogue(y, cout, plane, bias, res, self.act);
+    /// The CPU operands of `y = act(y + bias + residual)`, bias and residual taken from
+    /// `inputs`.
+    fn operands<'a>(&self, inputs: &[&'a Tensor]) -> Epi<'a> {
+        Epi {
+            bias: self.bias.then(|| inputs[2].data.as_slice()),
+            res: self
+                .residual
+                .then(|| inputs[2 + self.bias as usize].data.as_slice()),
+            act: self.act,
+        }
     }
 }
 
@@ -165,28 +168,69 @@ fn epilogue_isa(
     act: Act,
     isa: Isa,
 ) {
-    if (bias.is_none() && res.is_none() && act == Act::None) || plane == 0 {
+    let epi = Epi { bias, res, act };
+    if epi.is_none() || plane == 0 {
         return;
     }
     y.par_chunks_mut(plane).enumerate().for_each(|(nc, row)| {
         simd::with(
             isa,
             #[inline(always)]
-            || {
-                let b = bias.map(|b| b[nc % c]).unwrap_or(0.0);
-                match res {
-                    Some(r) => {
-                        let r = &r[nc * plane..(nc + 1) * plane];
-                        for (v, r) in row.iter_mut().zip(r) {
-                            *v = *v + b + r;
-                        }
-                    }
-                    None => row.iter_mut().for_each(|v| *v += b),
-                }
-                act.apply_slice(row);
-            },
+            || epi.row(row, nc % c, nc * plane),
         )
     });
+}
+
+/// The epilogue's operands, `y = act(y + bias[c] + res)`: the Winograd path applies it in its
+/// inverse transform, the direct path ([`conv_cpu_epi`]) to each band of output columns
+/// right after the band's GEMM, while the band is in the core's cache, with the same
+/// operations as the separate pass ([`epilogue`]) and so the same bits.
+#[derive(Clone, Copy)]
+pub(crate) struct Epi<'a> {
+    pub bias: Option<&'a [f32]>,
+    /// Of the output's layout (`[Cout, plane]` per image: the caller slices it per image).
+    pub res: Option<&'a [f32]>,
+    pub act: Act,
+}
+
+impl<'a> Epi<'a> {
+    /// No epilogue.
+    pub const NONE: Epi<'static> = Epi {
+        bias: None,
+        res: None,
+        act: Act::None,
+    };
+
+    /// Whether it changes nothing (then no pass runs at all: the output's bits stay, -0.0
+    /// included).
+    pub fn is_none(&self) -> bool {
+        self.bias.is_none() && self.res.is_none() && self.act == Act::None
+    }
+
+    /// This epilogue with the residual of image `b` of `len` values per image.
+    fn image(self, b: usize, len: usize) -> Epi<'a> {
+        Epi {
+            res: self.res.map(|r| &r[b * len..(b + 1) * len]),
+            ..self
+        }
+    }
+
+    /// `row = act(row + bias[co] + res[at..])`: the values of channel `co` from element `at`
+    /// of the output (and of the residual).
+    #[inline(always)]
+    fn row(&self, row: &mut [f32], co: usize, at: usize) {
+        let b = self.bias.map(|b| b[co]).unwrap_or(0.0);
+        match self.res {
+            Some(r) => {
+                let r = &r[at..at + row.len()];
+                for (v, r) in row.iter_mut().zip(r) {
+                    *v = *v + b + r;
+                }
+            }
+            None => row.iter_mut().for_each(|v| *v += b),
+        }
+        self.act.apply_slice(row);
+    }
 }
 
 // ---- the ops -------------------------------------------------------------------------------
@@ -253,12 +297,14 @@ impl<T: ConvOp> Op for T {
             .expect("shapes checked at graph build");
         let y = &mut outputs[0].data;
         let (x, w) = (&inputs[0].data, &inputs[1].data);
+        let epi = self.epi().operands(inputs);
         if transposed::<T>() {
+            // (the scatter writes each output from several bands: the epilogue runs after it)
             convt3d::convt3d_cpu(&g, x, w, y);
+            epilogue(y, g.cout, g.out_vox(), epi.bias, epi.res, epi.act);
         } else {
-            conv_cpu(&g, x, w, y);
+            conv_cpu_epi(&g, x, w, epi, y);
         }
-        self.epi().apply_cpu(inputs, y, g.cout, g.out_vox());
     }
 
     /// The direct convolutions overwrite every output (gemm without reading the destination);
@@ -298,14 +344,7 @@ impl<T: ConvOp> Op for T {
         let Some(ww) = prepared.downcast_ref::<winograd::WinoWeights>() else {
             return self.cpu(inputs, outputs);
         };
-        let epi = self.epi();
-        let e = winograd::Epi {
-            bias: epi.bias.then(|| inputs[2].data.as_slice()),
-            res: epi
-                .residual
-                .then(|| inputs[2 + epi.bias as usize].data.as_slice()),
-            act: epi.act,
-        };
+        let e = self.epi().operands(inputs);
         if T::RANK == 5 {
             winograd::conv3(&g, &inputs[0].data, ww, e, &mut outputs[0].data);
         } else {
@@ -473,7 +512,9 @@ unsafe impl Sync for SendPtr {}
 /// matrix with `fill(r0, r1, col)` (`[k, (r1 - r0) * row_len]`) and multiplying it with a
 /// single-threaded gemm straight into its columns of `y`, so the column matrix never leaves the
 /// core's cache (with one big im2col the narrow layers are memory bound). `direct`: the column
-/// matrix is this `[k, rows * row_len]` slice itself (1x1x1 stride-1 convolutions).
+/// matrix is this `[k, rows * row_len]` slice itself (1x1x1 stride-1 convolutions). `epi`
+/// (its residual `[cout, rows * row_len]`) is applied to each band's columns right after its
+/// gemm.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn band_gemm(
     y: &mut [f32],
@@ -484,6 +525,7 @@ pub(crate) fn band_gemm(
     row_len: usize,
     target: usize,
     direct: Option<&[f32]>,
+    epi: Epi<'_>,
     fill: impl Fn(usize, usize, &mut [f32]) + Sync,
 ) {
     let p = rows * row_len;
@@ -492,10 +534,14 @@ pub(crate) fn band_gemm(
     }
     if k == 0 {
         y[..cout * p].fill(0.0); // an empty sum (the output may hold stale values)
-        return;
+        return epilogue(&mut y[..cout * p], cout, p, epi.bias, epi.res, epi.act);
     }
     assert!(y.len() >= cout * p && w.len() >= cout * k);
     assert!(direct.is_none_or(|x| x.len() >= k * p));
+    assert!(
+        epi.bias.is_none_or(|b| b.len() >= cout) && epi.res.is_none_or(|r| r.len() >= cout * p)
+    );
+    let isa = Isa::detected();
     let band = (target / (k * row_len)).clamp(1, rows);
     let yp = SendPtr(y.as_mut_ptr());
     (0..rows.div_ceil(band))
@@ -527,6 +573,21 @@ pub(crate) fn band_gemm(
                     gemm::Parallelism::None,
                 )
             };
+            if !epi.is_none() {
+                simd::with(
+                    isa,
+                    #[inline(always)]
+                    || {
+                        for co in 0..cout {
+                            let at = co * p + r0 * row_len;
+                            // SAFETY: this band's columns of row co, written by its gemm
+                            // above and by no other band.
+                            let row = unsafe { std::slice::from_raw_parts_mut(yp.0.add(at), cols) };
+                            epi.row(row, co, at);
+                        }
+                    },
+                )
+            }
         });
 }
 
@@ -633,8 +694,15 @@ pub fn gemm_into(
 }
 
 /// `conv(x, w)` without the epilogue, every image (`w` is `[Cout, Cin, kd, kh, kw]`).
+#[cfg(test)]
 pub(crate) fn conv_cpu(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32]) {
-    conv_cpu_banded(g, x, w, y, BAND_VALUES)
+    conv_cpu_epi(g, x, w, Epi::NONE, y)
+}
+
+/// `act(conv(x, w) + bias + residual)`, every image: the epilogue applied to each band while
+/// it is in cache, bit for bit [`conv_cpu`] followed by [`epilogue`].
+pub(crate) fn conv_cpu_epi(g: &Geo, x: &[f32], w: &[f32], epi: Epi<'_>, y: &mut [f32]) {
+    conv_cpu_banded(g, x, w, epi, y, BAND_VALUES)
 }
 
 /// Whether [`conv_cpu`] takes the shifted-tap path ([`conv_shifted_taps`]): stride-1 3-D
@@ -651,9 +719,9 @@ fn shifted_taps(g: &Geo) -> bool {
 const SHIFTED_MIN_CIN_COUT: usize = 256;
 
 /// [`conv_cpu`] with bands of about `target` column-matrix (or slab) values.
-fn conv_cpu_banded(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) {
+fn conv_cpu_banded(g: &Geo, x: &[f32], w: &[f32], epi: Epi<'_>, y: &mut [f32], target: usize) {
     if shifted_taps(g) {
-        return conv_shifted_taps(g, x, w, y, target);
+        return conv_shifted_taps(g, x, w, epi, y, target);
     }
     let (k, vin, vout) = (g.cin * g.taps(), g.cin * g.in_vox(), g.out_vox());
     for b in 0..g.n {
@@ -669,6 +737,7 @@ fn conv_cpu_banded(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) 
             g.o[2],
             target,
             direct,
+            epi.image(b, g.cout * vout),
             |r0, r1, col| im2col(g, xb, r0, r1, col),
         );
     }
@@ -688,7 +757,7 @@ fn conv_cpu_banded(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) 
 /// (Measured against a channels-last slab that makes the `kw` taps along W one GEMM of
 /// `K = kw * Cin`: that was slower at every layer of the network, the transposing copy
 /// costing more than the fewer, deeper GEMMs save.)
-fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize) {
+fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], epi: Epi<'_>, y: &mut [f32], target: usize) {
     let (cin, cout, taps) = (g.cin, g.cout, g.taps());
     let [d, h, wi] = g.i;
     let [kd, kh, kw] = g.k;
@@ -699,8 +768,12 @@ fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize
     assert!(x.len() >= g.n * cin * vin && y.len() >= g.n * cout * vout);
     if cout == 0 || vout == 0 || cin == 0 {
         y[..g.n * cout * vout].fill(0.0);
-        return;
+        let y = &mut y[..g.n * cout * vout];
+        return epilogue(y, cout, vout, epi.bias, epi.res, epi.act);
     }
+    assert!(epi.bias.is_none_or(|b| b.len() >= cout));
+    assert!(epi.res.is_none_or(|r| r.len() >= g.n * cout * vout));
+    let isa = Isa::detected();
     // The weight as one [Cout, Cin] matrix per tap.
     let mut wt = vec![0f32; taps * cout * cin];
     for co in 0..cout {
@@ -717,6 +790,7 @@ fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize
     for b in 0..g.n {
         let xb = &x[b * cin * vin..(b + 1) * cin * vin];
         let yp = SendPtr(y[b * cout * vout..(b + 1) * cout * vout].as_mut_ptr());
+        let epi = epi.image(b, cout * vout);
         (0..od * bands).into_par_iter().for_each_init(
             || (Vec::new(), Vec::new()),
             |(slab, acc): &mut (Vec<f32>, Vec<f32>), bi| {
@@ -779,17 +853,26 @@ fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], y: &mut [f32], target: usize
                     acc.fill(0.0);
                 }
                 let yp = yp;
-                for co in 0..cout {
-                    for r in 0..nr {
-                        let src = &acc[co * n + r * wp..][..ow];
-                        // SAFETY: bands write the disjoint rows (z, y0 + r) of every output
-                        // channel of this image; each row is ow values inside y.
-                        unsafe {
-                            let dst = yp.0.add(co * vout + (z * oh + y0 + r) * ow);
-                            std::ptr::copy_nonoverlapping(src.as_ptr(), dst, ow);
+                simd::with(
+                    isa,
+                    #[inline(always)]
+                    || {
+                        for co in 0..cout {
+                            for r in 0..nr {
+                                let at = co * vout + (z * oh + y0 + r) * ow;
+                                let src = &mut acc[co * n + r * wp..][..ow];
+                                if !epi.is_none() {
+                                    epi.row(src, co, at);
+                                }
+                                // SAFETY: bands write the disjoint rows (z, y0 + r) of every
+                                // output channel of this image; each row is ow values inside y.
+                                unsafe {
+                                    std::ptr::copy_nonoverlapping(src.as_ptr(), yp.0.add(at), ow)
+                                };
+                            }
                         }
-                    }
-                }
+                    },
+                )
             },
         );
     }
@@ -1059,6 +1142,61 @@ mod tests {
                             f.iter().zip(&y).all(|(a, b)| a.to_bits() == b.to_bits()),
                             "{act:?} {isa:?}: other bits"
                         ),
+                    }
+                }
+            }
+        }
+    }
+
+    /// The epilogue fused into the direct path's bands (`conv_cpu_epi`) gives the bits of the
+    /// convolution followed by the separate pass, on the im2col bands (strided 2-D 3x3, a 1x1
+    /// whose column matrix is the input, a strided 3-D one) and the shifted-tap path (3-D
+    /// stride 1), two images, odd sizes, bands of one row to one band, with every mix of bias,
+    /// residual and activation.
+    #[test]
+    fn fused_direct_epilogue_is_the_separate_pass() {
+        let mut rng = crate::ops::Rng::new(31);
+        // (x shape, w shape, rank, stride, padding)
+        let cases: &[(&[usize], &[usize], usize, usize, usize)] = &[
+            (&[2, 5, 13, 11], &[7, 5, 3, 3], 4, 2, 1),
+            (&[2, 6, 9, 7], &[5, 6, 1, 1], 4, 1, 0),
+            (&[2, 3, 5, 9, 7], &[4, 3, 3, 3, 3], 5, 2, 1),
+            (&[2, 16, 4, 7, 9], &[17, 16, 3, 3, 3], 5, 1, 1),
+        ];
+        for &(xs, ws, rank, st, pd) in cases {
+            let x = rng.tensor(xs, 1.0);
+            let w = rng.tensor(ws, 0.5);
+            let g = conv_geo(xs, ws, rank, [st; 3], [pd; 3]).unwrap();
+            let out = g.n * g.cout * g.out_vox();
+            let bias = rng.tensor(&[g.cout], 1.0).data;
+            let res = rng.tensor(&[out], 1.0).data;
+            assert_eq!(shifted_taps(&g), rank == 5 && st == 1, "{xs:?}: the path");
+            for act in [Act::None, Act::LeakyRelu(0.1), Act::Sigmoid] {
+                for (b, r) in [
+                    (None, None),
+                    (Some(&bias[..]), None),
+                    (None, Some(&res[..])),
+                    (Some(&bias[..]), Some(&res[..])),
+                ] {
+                    let epi = Epi {
+                        bias: b,
+                        res: r,
+                        act,
+                    };
+                    for target in [1, 500, 1 << 30] {
+                        let mut want = vec![0f32; out];
+                        conv_cpu_banded(&g, &x.data, &w.data, Epi::NONE, &mut want, target);
+                        epilogue(&mut want, g.cout, g.out_vox(), b, r, act);
+                        let mut got = vec![f32::NAN; out];
+                        conv_cpu_banded(&g, &x.data, &w.data, epi, &mut got, target);
+                        assert!(
+                            got.iter()
+                                .zip(&want)
+                                .all(|(a, b)| a.to_bits() == b.to_bits()),
+                            "{xs:?} {act:?} bias {} res {} target {target}: other bits",
+                            b.is_some(),
+                            r.is_some()
+                        );
                     }
                 }
             }

@@ -57,8 +57,9 @@
 //! `CompileOptions::cpu_prepare = false` (`--cpu-conv direct` on the CLI) turns the whole
 //! thing off: every convolution then runs the direct path, bit for bit as before.
 
-use super::Geo;
+use super::{Epi, Geo};
 use crate::ops::simd::{self, Isa};
+#[cfg(test)]
 use crate::ops::Act;
 use rayon::prelude::*;
 
@@ -322,14 +323,6 @@ pub(crate) fn transform_weights(kind: Kind, w: &[f32], cout: usize, cin: usize) 
         Kind::F4H => go(&F45::AX, &Id::AX, w, cout, cin),
     };
     WinoWeights { kind, cout, cin, u }
-}
-
-/// The epilogue's operands.
-#[derive(Clone, Copy)]
-pub(crate) struct Epi<'a> {
-    pub bias: Option<&'a [f32]>,
-    pub res: Option<&'a [f32]>,
-    pub act: Act,
 }
 
 #[derive(Clone, Copy)]
