@@ -65,6 +65,7 @@ impl ConvOp for Conv3d {
 
 #[cfg(test)]
 pub(crate) mod tests {
+    use super::super::{conv_cpu_banded, conv_shifted_taps, Epi};
     use super::*;
     use crate::gpu::KernelPolicy;
     use crate::graph::Op;
@@ -151,14 +152,7 @@ pub(crate) mod tests {
         let g = geo3(&x.shape, &wt.shape, 1, 1).unwrap();
         for target in [1, 54 * 2, 54 * 7, 1 << 30] {
             let mut y = vec![0f32; 2 * 3 * g.out_vox()];
-            super::super::conv_cpu_banded(
-                &g,
-                &x.data,
-                &wt.data,
-                super::super::Epi::NONE,
-                &mut y,
-                target,
-            );
+            conv_cpu_banded(&g, &x.data, &wt.data, Epi::NONE, &mut y, target);
             assert_near_f64(&y, &want, 1e-5, format_args!("band target {target}"));
         }
     }
@@ -184,14 +178,7 @@ pub(crate) mod tests {
             let g = geo3(&x.shape, &wt.shape, 1, p).unwrap();
             for target in [1, 300, 1 << 30] {
                 let mut y = vec![f32::NAN; n * cout * g.out_vox()];
-                super::super::conv_shifted_taps(
-                    &g,
-                    &x.data,
-                    &wt.data,
-                    super::super::Epi::NONE,
-                    &mut y,
-                    target,
-                );
+                conv_shifted_taps(&g, &x.data, &wt.data, Epi::NONE, &mut y, target);
                 let what = format_args!("k{k:?} p{p} band target {target}");
                 assert!(
                     y.iter().all(|v| v.is_finite()),
