@@ -294,23 +294,33 @@ impl Op for Lookup {
             }
         }
         let disp = &inputs[0].data;
+        // Compiled for the CPU's best path (simd::with): `sample_1d`'s `mul_add` is then one
+        // FMA instruction instead of a call to libm's software `fmaf` (both round once: the
+        // same bits).
+        let isa = crate::ops::simd::Isa::detected();
         outputs[0]
             .data
             .par_chunks_mut(t * hw)
             .zip(groups)
             .for_each(|(out, (n, i, g))| {
-                let vol = inputs[1 + i];
-                let (gn, dn) = (vol.shape[1], vol.shape[3]);
-                let scale = self.level_scales[i];
-                for q in 0..hw {
-                    let p = n * hw + q;
-                    let row = &vol.data[(p * gn + g) * dn..][..dn];
-                    let x0 = disp[p] * scale;
-                    for k in 0..t {
-                        let dx = k as f32 - self.radius as f32;
-                        out[k * hw + q] = sample_1d(row, dx + x0);
-                    }
-                }
+                crate::ops::simd::with(
+                    isa,
+                    #[inline(always)]
+                    || {
+                        let vol = inputs[1 + i];
+                        let (gn, dn) = (vol.shape[1], vol.shape[3]);
+                        let scale = self.level_scales[i];
+                        for q in 0..hw {
+                            let p = n * hw + q;
+                            let row = &vol.data[(p * gn + g) * dn..][..dn];
+                            let x0 = disp[p] * scale;
+                            for k in 0..t {
+                                let dx = k as f32 - self.radius as f32;
+                                out[k * hw + q] = sample_1d(row, dx + x0);
+                            }
+                        }
+                    },
+                )
             });
     }
 
