@@ -279,6 +279,28 @@ mod act_tests {
         assert!(exp_f64(1e6).is_finite());
     }
 
+    /// How many of `xs` give other bits in `got` than in `want`; asserts that each of those is
+    /// within one f32 ulp of `want`.
+    fn differing_within_an_ulp(
+        xs: &[f32],
+        got: impl Fn(f32) -> f32,
+        want: impl Fn(f32) -> f32,
+    ) -> usize {
+        let mut differ = 0;
+        for &x in xs {
+            let (g, w) = (got(x), want(x));
+            if g.to_bits() != w.to_bits() {
+                differ += 1;
+                let ulp = (w.abs().max(f32::MIN_POSITIVE) * f32::EPSILON) as f64;
+                assert!(
+                    ((g - w) as f64).abs() <= ulp,
+                    "f({x:e}) = {g:e}, want {w:e}"
+                );
+            }
+        }
+        differ
+    }
+
     /// Tanh and sigmoid through `tanh_f64` / `exp_f64` against libm's f64 functions: within
     /// 1e-14 relative in f64, and the f32 results within one f32 ulp of libm's rounded to f32
     /// (the same bits but where the f64 value lies within ~1e-14 of an f32 rounding
@@ -334,18 +356,7 @@ mod act_tests {
             (Act::Tanh, (|x: f64| x.tanh()) as fn(f64) -> f64),
             (Act::Sigmoid, |x: f64| 1.0 / (1.0 + (-x).exp())),
         ] {
-            let mut differ = 0usize;
-            for &x in &xs {
-                let (got, want) = (act.apply(x), libm(x as f64) as f32);
-                if got.to_bits() != want.to_bits() {
-                    differ += 1;
-                    let ulp = (want.abs().max(f32::MIN_POSITIVE) * f32::EPSILON) as f64;
-                    assert!(
-                        ((got - want) as f64).abs() <= ulp,
-                        "{act:?}({x:e}) = {got:e}, libm {want:e}"
-                    );
-                }
-            }
+            let differ = differing_within_an_ulp(&xs, |x| act.apply(x), |x| libm(x as f64) as f32);
             // measured: none of the 400,013 differ (so the CPU outputs kept their bytes)
             eprintln!(
                 "{act:?}: {differ} of {} differ from libm's, rounded to f32",
@@ -372,24 +383,18 @@ mod act_tests {
         xs.extend([
             0.0, -0.0, 19.999, 20.0, 20.001, -20.0, 1e-30, -1e-30, 1e30, -1e30, -800.0, 800.0,
         ]);
-        let mut differ = 0usize;
-        for &x in &xs {
-            let got = Act::Mish.apply(x);
-            let xd = x as f64;
-            let want = if x > 20.0 {
-                x
-            } else {
-                (xd * xd.exp().ln_1p().tanh()) as f32
-            };
-            if got.to_bits() != want.to_bits() {
-                differ += 1;
-                let ulp = (want.abs().max(f32::MIN_POSITIVE) * f32::EPSILON) as f64;
-                assert!(
-                    ((got - want) as f64).abs() <= ulp,
-                    "mish({x:e}) = {got:e}, f64 formula {want:e}"
-                );
-            }
-        }
+        let differ = differing_within_an_ulp(
+            &xs,
+            |x| Act::Mish.apply(x),
+            |x| {
+                let xd = x as f64;
+                if x > 20.0 {
+                    x
+                } else {
+                    (xd * xd.exp().ln_1p().tanh()) as f32
+                }
+            },
+        );
         assert!(differ * 1000 < xs.len(), "{differ} of {} differ", xs.len());
         let mut y = xs.clone();
         Act::Mish.apply_slice(&mut y);

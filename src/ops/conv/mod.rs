@@ -145,30 +145,14 @@ pub(crate) fn unfused_epilogue(residual: bool, act: Act, out: usize) -> (usize, 
     (passes, passes as u64 * 2 * out as u64 * 4)
 }
 
-/// `y = act(y + bias[c] + res)` over `[N, c, plane]` (the CPU epilogue of the family, and of
-/// the attention's projection).
-pub(crate) fn epilogue(
-    y: &mut [f32],
-    c: usize,
-    plane: usize,
-    bias: Option<&[f32]>,
-    res: Option<&[f32]>,
-    act: Act,
-) {
-    epilogue_isa(y, c, plane, bias, res, act, Isa::detected())
+/// `y = act(y + bias[c] + res)` over `[N, c, plane]`: the CPU epilogue as a pass of its own
+/// (the transposed convolution's, after its scatter).
+pub(crate) fn epilogue(y: &mut [f32], c: usize, plane: usize, epi: Epi<'_>) {
+    epilogue_isa(y, c, plane, epi, Isa::detected())
 }
 
 /// [`epilogue`] with its loop compiled for `isa` ([`simd::with`]: the same bits on every path).
-fn epilogue_isa(
-    y: &mut [f32],
-    c: usize,
-    plane: usize,
-    bias: Option<&[f32]>,
-    res: Option<&[f32]>,
-    act: Act,
-    isa: Isa,
-) {
-    let epi = Epi { bias, res, act };
+fn epilogue_isa(y: &mut [f32], c: usize, plane: usize, epi: Epi<'_>, isa: Isa) {
     if epi.is_none() || plane == 0 {
         return;
     }
@@ -301,7 +285,7 @@ impl<T: ConvOp> Op for T {
         if transposed::<T>() {
             // (the scatter writes each output from several bands: the epilogue runs after it)
             convt3d::convt3d_cpu(&g, x, w, y);
-            epilogue(y, g.cout, g.out_vox(), epi.bias, epi.res, epi.act);
+            epilogue(y, g.cout, g.out_vox(), epi);
         } else {
             conv_cpu_epi(&g, x, w, epi, y);
         }
@@ -534,7 +518,7 @@ pub(crate) fn band_gemm(
     }
     if k == 0 {
         y[..cout * p].fill(0.0); // an empty sum (the output may hold stale values)
-        return epilogue(&mut y[..cout * p], cout, p, epi.bias, epi.res, epi.act);
+        return epilogue(&mut y[..cout * p], cout, p, epi);
     }
     assert!(y.len() >= cout * p && w.len() >= cout * k);
     assert!(direct.is_none_or(|x| x.len() >= k * p));
@@ -769,7 +753,7 @@ fn conv_shifted_taps(g: &Geo, x: &[f32], w: &[f32], epi: Epi<'_>, y: &mut [f32],
     if cout == 0 || vout == 0 || cin == 0 {
         y[..g.n * cout * vout].fill(0.0);
         let y = &mut y[..g.n * cout * vout];
-        return epilogue(y, cout, vout, epi.bias, epi.res, epi.act);
+        return epilogue(y, cout, vout, epi);
     }
     assert!(epi.bias.is_none_or(|b| b.len() >= cout));
     assert!(epi.res.is_none_or(|r| r.len() >= g.n * cout * vout));
@@ -1126,7 +1110,17 @@ mod tests {
                 let mut first: Option<Vec<f32>> = None;
                 for isa in Isa::available() {
                     let mut y = y0.clone();
-                    epilogue_isa(&mut y, c, plane, b, r, act, isa);
+                    epilogue_isa(
+                        &mut y,
+                        c,
+                        plane,
+                        Epi {
+                            bias: b,
+                            res: r,
+                            act,
+                        },
+                        isa,
+                    );
                     for (i, v) in y.iter().enumerate() {
                         let mut t = y0[i] as f64 + b.map_or(0.0, |b| b[(i / plane) % c] as f64);
                         t += r.map_or(0.0, |r| r[i] as f64);
@@ -1186,7 +1180,7 @@ mod tests {
                     for target in [1, 500, 1 << 30] {
                         let mut want = vec![0f32; out];
                         conv_cpu_banded(&g, &x.data, &w.data, Epi::NONE, &mut want, target);
-                        epilogue(&mut want, g.cout, g.out_vox(), b, r, act);
+                        epilogue(&mut want, g.cout, g.out_vox(), epi);
                         let mut got = vec![f32::NAN; out];
                         conv_cpu_banded(&g, &x.data, &w.data, epi, &mut got, target);
                         assert!(
